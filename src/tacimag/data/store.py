@@ -1,0 +1,915 @@
+"""Episode store: visuotactile demonstrations in a zarr (format 2) replay buffer.
+
+Layout
+------
+The layout is the one Diffusion Policy's ``ReplayBuffer`` uses, so its zarr-2 tools can
+read a tacimag store unchanged::
+
+    <path>/
+      .zgroup, .zattrs          root group; .zattrs holds the store attributes (below)
+      data/<key>                every step of every episode, concatenated along axis 0
+      meta/episode_ends         int64, cumulative episode lengths (episode i is rows
+                                episode_ends[i-1]:episode_ends[i], with episode_ends[-1] = 0)
+
+Per-step keys are channel-last, e.g. ``rgb_wrist``/``rgb_front``/``tactile_rgb`` (HxWx3 uint8),
+``tactile_ff`` (HxWx3 float32 newtons, 10x14x3 for the default sensor), ``ee_pos`` (3 float32),
+``ee_quat`` (4 float32, wxyz), ``gripper`` (1 float32), ``action`` (6 or 7 float32). A store may
+hold any subset of them plus other keys. The known keys are checked against ``KNOWN_KEYS``
+when the first episode is written. Image-like keys (uint8, ndim >= 3 per row) get chunks of one
+frame; other keys get chunks of up to 1024 rows (at most about 2 MiB each). Everything is
+compressed with Blosc zstd, bit-shuffled.
+
+Root attributes (``store.attrs``)
+---------------------------------
+* the free dict passed to ``EpisodeStore.create`` (``task`` is required, a str; ``sensor``,
+  etc. are up to the writer; values must be JSON-serialisable, numpy values are converted);
+* ``tacimag_schema``: int, ``SCHEMA_VERSION``;
+* ``tacimag_commit``: ``{"episodes": n, "steps": N}``, the commit record (see below);
+* ``episodes_meta``: one dict per committed episode, the ``meta`` given to ``add_episode``;
+* ``seeds`` and ``episode_success``: one entry per committed episode, copied from
+  ``meta["seed"]`` and ``meta["success"]`` (``None`` where an episode did not give one).
+
+Atomic commit
+-------------
+A process killed at any moment in ``add_episode`` must leave every finished episode readable
+and no partial episode visible. zarr's LocalStore writes each file to a temporary name and
+``os.replace``-s it into place, so a single file is never torn. A zarr operation that touches
+several files (a resize, several chunks) can still be cut between files. ``add_episode``
+therefore writes, in this order:
+
+1. the data rows: each ``data/<key>`` is resized to N + T and rows N:N+T are written;
+2. ``meta/episode_ends`` is resized to n + 1 and its new entry written (the index that
+   Diffusion-Policy tools read);
+3. the root ``.zattrs``, holding the new ``tacimag_commit`` record and the episode's meta.
+   This is one file, replaced atomically. **This write is the commit.**
+
+Readers trust the commit record only: ``len(store)`` is ``tacimag_commit["episodes"]``, only
+``episode_ends[:n]`` is used, and only data rows below ``episode_ends[n-1]`` are visible.
+Anything a killed writer left beyond that (longer data arrays, an extra or torn
+``episode_ends`` entry, ``*.partial`` temporary files) is ignored by ``open``. It is removed
+by ``create(..., mode="append")``, by ``repair``, and by the next ``add_episode``, before
+anything new is written. Previously committed rows are never rewritten: growing an array only
+adds rows, and truncation only drops rows past the commit. So a kill cannot damage a finished
+episode. Stores from other tools (no tacimag attrs) have no commit record. For them,
+``episode_ends`` itself is the commit and extra data rows are ignored the same way.
+
+The guarantee covers the process being killed (SIGKILL, crash, exception). zarr does not
+fsync, so after a power loss or OS crash the file system decides what survived.
+A single writer per store is assumed; readers may run alongside it.
+
+Determinism: the same inputs give byte-identical files (no timestamps, fixed codec settings).
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import math
+import os
+import re
+import shutil
+from collections.abc import Iterator, Mapping
+from pathlib import Path
+from typing import Any
+
+import numcodecs
+import numpy as np
+import zarr
+from zarr.storage import LocalStore
+
+__all__ = ["DatasetError", "EpisodeStore", "LazyArray", "KNOWN_KEYS", "SCHEMA_VERSION"]
+
+SCHEMA_VERSION = 1
+
+# Attribute names that the store manages itself; a writer's attrs may not set them
+# (``tacimag_schema`` may be given if it equals SCHEMA_VERSION).
+_SCHEMA_ATTR = "tacimag_schema"
+_COMMIT_ATTR = "tacimag_commit"
+_EPISODES_META_ATTR = "episodes_meta"
+_SEEDS_ATTR = "seeds"
+_SUCCESS_ATTR = "episode_success"
+_MANAGED_ATTRS = (_SCHEMA_ATTR, _COMMIT_ATTR, _EPISODES_META_ATTR, _SEEDS_ATTR, _SUCCESS_ATTR)
+
+_MODES = ("x", "overwrite", "append")
+_KEY_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.\-]*$")
+# zarr's LocalStore writes <file>.<uuid4 hex>.partial and then renames it into place.
+_PARTIAL_RE = re.compile(r"\.[0-9a-f]{32}\.partial$")
+
+_VECTOR_CHUNK_ROWS = 1024
+_VECTOR_CHUNK_BYTES = 2 << 20
+_EPISODE_ENDS_CHUNK = 1024
+
+
+def _compressor() -> numcodecs.Blosc:
+    return numcodecs.Blosc(cname="zstd", clevel=3, shuffle=numcodecs.Blosc.BITSHUFFLE)
+
+
+# Known per-step keys: name -> (dtype, allowed per-step shapes or a check, description).
+def _image_shape(shape: tuple[int, ...]) -> bool:
+    return len(shape) == 3 and shape[2] == 3 and shape[0] > 0 and shape[1] > 0
+
+
+KNOWN_KEYS: dict[str, tuple[np.dtype, Any, str]] = {
+    "rgb_wrist": (np.dtype(np.uint8), _image_shape, "HxWx3 uint8"),
+    "rgb_front": (np.dtype(np.uint8), _image_shape, "HxWx3 uint8"),
+    "tactile_rgb": (np.dtype(np.uint8), _image_shape, "HxWx3 uint8"),
+    "tactile_ff": (np.dtype(np.float32), _image_shape, "HxWx3 float32 (10x14x3 by default)"),
+    "ee_pos": (np.dtype(np.float32), {(3,)}, "(3,) float32"),
+    "ee_quat": (np.dtype(np.float32), {(4,)}, "(4,) float32 wxyz"),
+    "gripper": (np.dtype(np.float32), {(1,)}, "(1,) float32"),
+    "action": (np.dtype(np.float32), {(6,), (7,)}, "(6,) or (7,) float32"),
+}
+
+
+def _known_key_problem(key: str, trailing: tuple[int, ...], dtype: np.dtype) -> str | None:
+    spec = KNOWN_KEYS.get(key)
+    if spec is None and key.startswith("rgb_"):
+        spec = KNOWN_KEYS["rgb_wrist"]
+    if spec is None:
+        return None
+    want_dtype, shapes, desc = spec
+    ok_shape = shapes(trailing) if callable(shapes) else trailing in shapes
+    if dtype != want_dtype or not ok_shape:
+        return f"key {key!r} must be {desc} per step, got {trailing} {dtype}"
+    return None
+
+
+class DatasetError(Exception):
+    """A dataset cannot be opened, created or written. ``str()`` is one line: path and problem."""
+
+    def __init__(self, path: str | os.PathLike[str], problem: str) -> None:
+        self.path = os.fspath(path)
+        self.problem = " ".join(str(problem).split())
+        super().__init__(f"{self.path}: {self.problem}")
+
+
+def _to_json(value: Any, what: str, path: str) -> Any:
+    """Return ``value`` as plain JSON types (numpy scalars/arrays, tuples converted)."""
+    if value is None or isinstance(value, (bool, str)):
+        return value
+    if isinstance(value, (int, float)):
+        return value
+    if isinstance(value, np.generic):
+        return _to_json(value.item(), what, path)
+    if isinstance(value, np.ndarray):
+        if value.dtype.kind not in "biuf":
+            raise DatasetError(path, f"{what}: numpy array of dtype {value.dtype} is not JSON")
+        return value.tolist()
+    if isinstance(value, (list, tuple)):
+        return [_to_json(v, what, path) for v in value]
+    if isinstance(value, Mapping):
+        out = {}
+        for k, v in value.items():
+            if not isinstance(k, str):
+                raise DatasetError(path, f"{what}: key {k!r} is not a str")
+            out[k] = _to_json(v, f"{what}[{k!r}]", path)
+        return out
+    raise DatasetError(path, f"{what}: a {type(value).__name__} cannot be stored as JSON")
+
+
+def _json_equal(a: Any, b: Any) -> bool:
+    return json.dumps(a, sort_keys=True) == json.dumps(b, sort_keys=True)
+
+
+def _read_root_attrs_file(path: Path) -> dict | None:
+    """The root ``.zattrs`` of a zarr-2 store as a dict, or None if absent/unreadable."""
+    try:
+        with open(path / ".zattrs", encoding="utf-8") as f:
+            attrs = json.load(f)
+    except (OSError, ValueError):
+        return None
+    return attrs if isinstance(attrs, dict) else None
+
+
+def _is_tacimag_dir(path: Path) -> bool:
+    if path.is_symlink() or not path.is_dir():
+        return False
+    attrs = _read_root_attrs_file(path)
+    return attrs is not None and isinstance(attrs.get(_SCHEMA_ATTR), int)
+
+
+def _remove_tacimag_store(path: Path) -> None:
+    """Delete a tacimag store, its root ``.zattrs`` last.
+
+    If the deletion is cut short, the path still reads as a tacimag store, so
+    "overwrite" can be retried.
+    """
+    with os.scandir(path) as entries:
+        names = sorted(e.name for e in entries)
+    for name in names:
+        if name in (".zattrs", ".zgroup"):
+            continue
+        child = path / name
+        if child.is_dir() and not child.is_symlink():
+            shutil.rmtree(child)
+        else:
+            child.unlink()
+    (path / ".zgroup").unlink(missing_ok=True)
+    (path / ".zattrs").unlink(missing_ok=True)
+    path.rmdir()
+
+
+class LazyArray:
+    """Read-only view of one ``data/<key>`` array, limited to the committed rows.
+
+    Indexing reads from disk and returns numpy arrays. Axis 0 accepts an int, a slice (any
+    step) or a 1-D int/bool array. The other axes accept anything zarr accepts. The
+    underlying zarr array (which may hold uncommitted rows) is ``.zarr_array``.
+    """
+
+    def __init__(self, array: zarr.Array, n_rows: int, key: str, path: str) -> None:
+        self.zarr_array = array
+        self.key = key
+        self._n = int(n_rows)
+        self._path = path
+
+    @property
+    def shape(self) -> tuple[int, ...]:
+        return (self._n, *self.zarr_array.shape[1:])
+
+    @property
+    def dtype(self) -> np.dtype:
+        return np.dtype(self.zarr_array.dtype)
+
+    @property
+    def ndim(self) -> int:
+        return len(self.zarr_array.shape)
+
+    @property
+    def chunks(self) -> tuple[int, ...]:
+        return tuple(self.zarr_array.chunks)
+
+    def __len__(self) -> int:
+        return self._n
+
+    def __repr__(self) -> str:
+        return f"<LazyArray data/{self.key} shape={self.shape} dtype={self.dtype}>"
+
+    def __array__(self, dtype: Any = None, copy: bool | None = None) -> np.ndarray:
+        out = self[:]
+        return out if dtype is None else out.astype(dtype)
+
+    def _read(self, selection: tuple, orthogonal: bool = False) -> np.ndarray:
+        try:
+            if orthogonal:
+                return np.asarray(self.zarr_array.oindex[selection])
+            return np.asarray(self.zarr_array[selection])
+        except (IndexError, TypeError):
+            raise
+        except Exception as e:  # corrupt chunk, unreadable file, ...
+            raise DatasetError(
+                self._path, f"cannot read data/{self.key}: {type(e).__name__}: {e}"
+            ) from e
+
+    def __getitem__(self, index: Any) -> np.ndarray:
+        idx = index if isinstance(index, tuple) else (index,)
+        if any(i is None for i in idx):
+            raise TypeError("LazyArray does not support np.newaxis")
+        n_ell = sum(1 for i in idx if i is Ellipsis)
+        if n_ell > 1:
+            raise IndexError("an index can only have a single ellipsis ('...')")
+        if n_ell:
+            pos = next(k for k, i in enumerate(idx) if i is Ellipsis)
+            fill = (slice(None),) * (self.ndim - len(idx) + 1)
+            idx = idx[:pos] + fill + idx[pos + 1 :]
+        if not idx:
+            idx = (slice(None),)
+        first, rest = idx[0], tuple(idx[1:])
+        n = self._n
+        if isinstance(first, (int, np.integer)) and not isinstance(first, (bool, np.bool_)):
+            i = int(first)
+            if not -n <= i < n:
+                raise IndexError(f"row {i} out of range for data/{self.key} with {n} rows")
+            return self._read((i % n, *rest))
+        if isinstance(first, slice):
+            start, stop, step = first.indices(n)
+            if step > 0:
+                return self._read((slice(start, stop, step), *rest))
+            rows = range(start, stop, step)
+            if len(rows) == 0:
+                return self._read((slice(0, 0), *rest))
+            fwd = self._read((slice(rows[-1], rows[0] + 1, -step), *rest))
+            return fwd[::-1]
+        sel = np.asarray(first)
+        if sel.ndim != 1:
+            raise IndexError("axis-0 index arrays must be 1-D")
+        if sel.dtype == bool:
+            if sel.shape[0] != n:
+                raise IndexError(f"boolean index of length {sel.shape[0]} for {n} rows")
+            sel = np.flatnonzero(sel)
+        elif sel.dtype.kind not in "iu":
+            raise IndexError(f"unsupported axis-0 index of dtype {sel.dtype}")
+        sel = sel.astype(np.int64)
+        if sel.size and (sel.min() < -n or sel.max() >= n):
+            raise IndexError(f"row index out of range for data/{self.key} with {n} rows")
+        sel = np.where(sel < 0, sel + n, sel)
+        if sel.size == 0:
+            return self._read((slice(0, 0), *rest))
+        return self._read((sel, *rest), orthogonal=True)
+
+
+class EpisodeStore:
+    """A replay-buffer zarr store of episodes. Build one with ``create`` or ``open``.
+
+    Read API: ``len(store)`` (committed episodes), ``n_steps``, ``keys()``, ``episode_ends``,
+    ``episode(i, keys=None)``, ``get(key)``, ``attrs``, ``info()``, ``is_tacimag``, ``path``.
+    Write API (stores from ``create``): ``add_episode(steps, meta=None)``.
+    """
+
+    def __init__(self, path: str, root: zarr.Group, *, writable: bool) -> None:
+        # Private: use EpisodeStore.create / EpisodeStore.open.
+        self._path = path
+        self._root = root
+        self._writable = writable
+        self._attrs: dict[str, Any] = {}
+        self._is_tacimag = False
+        self._n_episodes = 0
+        self._ends = np.zeros(0, dtype=np.int64)
+        self._ends_array: zarr.Array | None = None
+        self._meta_group: zarr.Group | None = None
+        self._data_group: zarr.Group | None = None
+        self._arrays: dict[str, zarr.Array] = {}
+
+    # ------------------------------------------------------------------ opening
+
+    @classmethod
+    def open(cls, path: str | os.PathLike[str]) -> EpisodeStore:
+        """Open a store read-only and validate it (DatasetError when it is not usable).
+
+        Stores without tacimag attributes (plain Diffusion-Policy/ManiFeel replay buffers)
+        open too, with ``is_tacimag`` False, provided they have ``meta/episode_ends`` and
+        ``data/``. zarr format 2 and 3 stores are both read.
+        """
+        spath = os.fspath(path)
+        root = cls._open_root(spath, read_only=True)
+        store = cls(spath, root, writable=False)
+        store._load(repairing=False)
+        return store
+
+    @classmethod
+    def create(
+        cls, path: str | os.PathLike[str], attrs: Mapping[str, Any], mode: str = "x"
+    ) -> EpisodeStore:
+        """Create (or continue) a tacimag store for writing (zarr format 2).
+
+        ``mode``:
+          * ``"x"``: create; DatasetError if anything exists at ``path``.
+          * ``"overwrite"``: replace an existing *tacimag* store (or empty folder); any other
+            file or folder at ``path`` is refused and left untouched.
+          * ``"append"``: continue an existing tacimag store. Its ``task`` and schema must
+            match, and every attribute given must equal the stored one (new attributes are
+            added). Uncommitted rows a killed writer left are removed first. If nothing
+            exists at ``path``, a new store is created.
+
+        ``attrs`` is a free dict of JSON-serialisable store attributes and must hold
+        ``task`` (a str). The managed names (``tacimag_commit``, ``episodes_meta``,
+        ``seeds``, ``episode_success``) are refused.
+        """
+        if mode not in _MODES:
+            raise ValueError(f"mode must be one of {_MODES}, got {mode!r}")
+        spath = os.fspath(path)
+        p = Path(spath)
+        user_attrs = cls._check_user_attrs(spath, attrs)
+
+        if os.path.lexists(p):
+            if mode == "x":
+                raise DatasetError(spath, "already exists (use mode='overwrite' or mode='append')")
+            if p.is_symlink():
+                raise DatasetError(spath, f"refusing to {mode}: path is a symlink")
+            if p.is_dir() and not any(p.iterdir()):
+                p.rmdir()  # an empty folder holds nothing to lose
+            elif not _is_tacimag_dir(p):
+                what = "folder" if p.is_dir() else "file"
+                raise DatasetError(
+                    spath, f"refusing to {mode}: existing {what} is not a tacimag store"
+                )
+            elif mode == "append":
+                root = cls._open_root(spath, read_only=False)
+                store = cls(spath, root, writable=True)
+                store._load(repairing=True)
+                store._check_compatible(user_attrs)
+                store._repair()
+                return store
+            else:  # overwrite
+                _remove_tacimag_store(p)
+        try:
+            os.makedirs(p)
+        except FileExistsError as e:
+            raise DatasetError(spath, "already exists") from e
+        except OSError as e:
+            raise DatasetError(spath, f"cannot create store: {e.strerror or e}") from e
+
+        full_attrs = {
+            **user_attrs,
+            _SCHEMA_ATTR: SCHEMA_VERSION,
+            _COMMIT_ATTR: {"episodes": 0, "steps": 0},
+            _EPISODES_META_ATTR: [],
+            _SEEDS_ATTR: [],
+            _SUCCESS_ATTR: [],
+        }
+        # The root attributes go first: a store cut short while being created is still
+        # recognisable as tacimag's, so "overwrite" and "append" can deal with it.
+        root = zarr.open_group(store=LocalStore(p), mode="w-", zarr_format=2, attributes=full_attrs)
+        store = cls(spath, root, writable=True)
+        store._attrs = copy.deepcopy(full_attrs)
+        store._is_tacimag = True
+        store._ensure_layout()
+        return store
+
+    @classmethod
+    def repair(cls, path: str | os.PathLike[str]) -> int:
+        """Remove what a killed writer left past the last commit. Returns the rows dropped.
+
+        Afterwards every ``data/<key>`` has exactly ``episode_ends[-1]`` rows, which
+        Diffusion Policy's ReplayBuffer requires. Only tacimag stores are repaired.
+        """
+        spath = os.fspath(path)
+        if not _is_tacimag_dir(Path(spath)):
+            raise DatasetError(spath, "cannot repair: not a tacimag store")
+        store = cls(spath, cls._open_root(spath, read_only=False), writable=True)
+        store._load(repairing=True)
+        return store._repair()
+
+    @staticmethod
+    def _open_root(spath: str, *, read_only: bool) -> zarr.Group:
+        p = Path(spath)
+        if not os.path.lexists(p):
+            raise DatasetError(spath, "no such file or directory")
+        if not p.is_dir():
+            raise DatasetError(spath, "not a zarr store (not a directory)")
+        try:
+            return zarr.open_group(
+                store=LocalStore(p, read_only=read_only),
+                mode="r" if read_only else "r+",
+                zarr_format=None if read_only else 2,
+                use_consolidated=False,
+            )
+        except zarr.errors.GroupNotFoundError as e:
+            raise DatasetError(spath, "not a zarr group (no .zgroup or zarr.json)") from e
+        except Exception as e:
+            raise DatasetError(
+                spath, f"corrupt zarr metadata at the root: {type(e).__name__}: {e}"
+            ) from e
+
+    def _node(self, group: zarr.Group, name: str, rel: str, *, required: bool = True) -> Any:
+        """``group[name]`` with a DatasetError saying 'missing' or 'corrupt'."""
+        try:
+            return group[name]
+        except KeyError as e:
+            on_disk = (Path(self._path) / rel).exists()
+            if not on_disk:
+                if not required:
+                    return None
+                raise DatasetError(
+                    self._path, f"not a replay-buffer store: {rel} is missing"
+                ) from e
+            raise DatasetError(
+                self._path, f"corrupt zarr metadata in {rel}: {type(e).__name__}: {e}"
+            ) from e
+        except Exception as e:
+            raise DatasetError(
+                self._path, f"corrupt zarr metadata in {rel}: {type(e).__name__}: {e}"
+            ) from e
+
+    def _load(self, *, repairing: bool) -> None:
+        """Read and validate metadata; with ``repairing``, tolerate a store cut short at
+        creation (meta/data missing while no episode is committed)."""
+        path = self._path
+        self._attrs = copy.deepcopy(dict(self._root.attrs))
+        self._is_tacimag = _SCHEMA_ATTR in self._attrs
+        commit = None
+        if self._is_tacimag:
+            schema = self._attrs[_SCHEMA_ATTR]
+            if not isinstance(schema, int) or schema > SCHEMA_VERSION or schema < 1:
+                raise DatasetError(
+                    path,
+                    f"unsupported tacimag_schema {schema!r} (this tacimag reads {SCHEMA_VERSION})",
+                )
+            commit = self._attrs.get(_COMMIT_ATTR)
+            if not (
+                isinstance(commit, dict)
+                and isinstance(commit.get("episodes"), int)
+                and isinstance(commit.get("steps"), int)
+                and commit["episodes"] >= 0
+                and commit["steps"] >= 0
+            ):
+                raise DatasetError(path, f"corrupt {_COMMIT_ATTR} attribute: {commit!r}")
+            n_meta = len(self._attrs.get(_EPISODES_META_ATTR) or [])
+            if n_meta != commit["episodes"]:
+                raise DatasetError(
+                    path,
+                    f"{_EPISODES_META_ATTR} has {n_meta} entries for "
+                    f"{commit['episodes']} committed episodes",
+                )
+        tolerate_missing = repairing and commit is not None and commit["episodes"] == 0
+
+        meta = self._node(self._root, "meta", "meta", required=not tolerate_missing)
+        if meta is not None and not isinstance(meta, zarr.Group):
+            raise DatasetError(path, "not a replay-buffer store: meta is not a group")
+        ends_arr = None
+        if meta is not None:
+            ends_arr = self._node(
+                meta, "episode_ends", "meta/episode_ends", required=not tolerate_missing
+            )
+        data = self._node(self._root, "data", "data", required=not tolerate_missing)
+        if data is not None and not isinstance(data, zarr.Group):
+            raise DatasetError(path, "not a replay-buffer store: data is not a group")
+        self._meta_group, self._data_group = meta, data
+
+        if ends_arr is not None:
+            if not isinstance(ends_arr, zarr.Array) or len(ends_arr.shape) != 1:
+                raise DatasetError(path, "meta/episode_ends is not a 1-D array")
+            if np.dtype(ends_arr.dtype).kind not in "iu":
+                raise DatasetError(
+                    path, f"meta/episode_ends has dtype {ends_arr.dtype}, expected integers"
+                )
+            try:
+                raw_ends = np.asarray(ends_arr[:], dtype=np.int64)
+            except Exception as e:
+                raise DatasetError(
+                    path, f"cannot read meta/episode_ends: {type(e).__name__}: {e}"
+                ) from e
+        else:
+            raw_ends = np.zeros(0, dtype=np.int64)
+        self._ends_array = ends_arr
+
+        if commit is not None:
+            n = commit["episodes"]
+            if raw_ends.shape[0] < n:
+                raise DatasetError(
+                    path,
+                    f"meta/episode_ends has {raw_ends.shape[0]} entries for {n} committed episodes",
+                )
+            ends = raw_ends[:n].copy()
+            if n and int(ends[-1]) != commit["steps"]:
+                raise DatasetError(
+                    path,
+                    f"meta/episode_ends[{n - 1}] = {int(ends[-1])} but the commit "
+                    f"record says {commit['steps']} steps",
+                )
+            if not n and commit["steps"] != 0:
+                raise DatasetError(path, f"corrupt {_COMMIT_ATTR} attribute: {commit!r}")
+        else:
+            n, ends = raw_ends.shape[0], raw_ends.copy()
+        if n and np.any(np.diff(np.concatenate([[0], ends])) <= 0):
+            raise DatasetError(path, "meta/episode_ends is not strictly increasing")
+        self._n_episodes, self._ends = int(n), ends
+
+        n_steps = self.n_steps
+        arrays: dict[str, zarr.Array] = {}
+        if data is not None:
+            try:
+                names = sorted(data.array_keys())
+            except Exception as e:
+                raise DatasetError(
+                    path, f"corrupt zarr metadata under data/: {type(e).__name__}: {e}"
+                ) from e
+            for name in names:
+                arr = self._node(data, name, f"data/{name}")
+                if len(arr.shape) < 1:
+                    raise DatasetError(path, f"data/{name} is a 0-d array")
+                if arr.shape[0] < n_steps:
+                    raise DatasetError(
+                        path,
+                        f"data/{name} has {arr.shape[0]} rows but meta/episode_ends "
+                        f"needs {n_steps}",
+                    )
+                arrays[name] = arr
+        self._arrays = arrays
+
+    # ------------------------------------------------------------------ writing
+
+    @staticmethod
+    def _check_user_attrs(spath: str, attrs: Mapping[str, Any]) -> dict[str, Any]:
+        if not isinstance(attrs, Mapping):
+            raise DatasetError(spath, f"attrs must be a dict, got {type(attrs).__name__}")
+        out = _to_json(dict(attrs), "attrs", spath)
+        task = out.get("task")
+        if not isinstance(task, str) or not task:
+            raise DatasetError(spath, "attrs must contain 'task' (a non-empty str)")
+        if _SCHEMA_ATTR in out:
+            if out[_SCHEMA_ATTR] != SCHEMA_VERSION:
+                raise DatasetError(
+                    spath,
+                    f"attrs give {_SCHEMA_ATTR}={out[_SCHEMA_ATTR]!r}, this tacimag "
+                    f"writes {SCHEMA_VERSION}",
+                )
+            del out[_SCHEMA_ATTR]
+        bad = [k for k in _MANAGED_ATTRS if k in out]
+        if bad:
+            raise DatasetError(spath, f"attrs may not set {bad} (managed by the store)")
+        return out
+
+    def _check_compatible(self, user_attrs: dict[str, Any]) -> None:
+        stored_task = self._attrs.get("task")
+        if stored_task != user_attrs["task"]:
+            raise DatasetError(
+                self._path,
+                f"cannot append: store task is {stored_task!r}, attrs give {user_attrs['task']!r}",
+            )
+        for key, value in user_attrs.items():
+            if key in self._attrs and not _json_equal(self._attrs[key], value):
+                raise DatasetError(
+                    self._path, f"cannot append: attribute {key!r} differs from the store's"
+                )
+        new = {k: v for k, v in user_attrs.items() if k not in self._attrs}
+        if new:
+            merged = {**self._attrs, **new}
+            self._root.attrs.put(copy.deepcopy(merged))
+            self._attrs = merged
+
+    def _ensure_layout(self) -> None:
+        if self._meta_group is None:
+            self._meta_group = self._root.create_group("meta")
+        if self._ends_array is None:
+            self._ends_array = self._meta_group.create_array(
+                "episode_ends",
+                shape=(0,),
+                dtype=np.int64,
+                chunks=(_EPISODE_ENDS_CHUNK,),
+                compressors=None,
+                fill_value=0,
+            )
+        if self._data_group is None:
+            self._data_group = self._root.create_group("data")
+
+    def _repair(self) -> int:
+        """Drop everything past the last commit (see the module docstring). Returns rows
+        dropped (summed over keys)."""
+        self._ensure_layout()
+        dropped = self._discard_uncommitted()
+        root = Path(self._path)
+        for dirpath, _dirs, files in os.walk(root):
+            for name in files:
+                if _PARTIAL_RE.search(name):
+                    (Path(dirpath) / name).unlink(missing_ok=True)
+        return dropped
+
+    def _discard_uncommitted(self) -> int:
+        assert self._ends_array is not None and self._data_group is not None
+        dropped = 0
+        if self._ends_array.shape[0] != self._n_episodes:
+            self._ends_array.resize((self._n_episodes,))
+        n_steps = self.n_steps
+        if self._n_episodes == 0:
+            # Arrays without a committed row come from a first episode that never finished;
+            # drop them so the next first episode defines keys, shapes and dtypes afresh.
+            for key in list(self._arrays):
+                dropped += self._arrays[key].shape[0]
+                del self._data_group[key]
+            self._arrays = {}
+            return dropped
+        for arr in self._arrays.values():
+            if arr.shape[0] != n_steps:
+                dropped += arr.shape[0] - n_steps
+                arr.resize((n_steps, *arr.shape[1:]))
+        return dropped
+
+    def _require_writable(self) -> None:
+        if not self._writable:
+            raise DatasetError(self._path, "store was opened read-only (use EpisodeStore.create)")
+
+    def _check_steps(self, steps: Mapping[str, Any]) -> dict[str, np.ndarray]:
+        path = self._path
+        if not isinstance(steps, Mapping) or not steps:
+            raise DatasetError(path, "add_episode needs a non-empty dict of per-step arrays")
+        arrays: dict[str, np.ndarray] = {}
+        lengths = {}
+        for key, value in steps.items():
+            if not isinstance(key, str) or not _KEY_RE.match(key):
+                raise DatasetError(path, f"invalid key name {key!r}")
+            a = np.asarray(value)
+            if a.dtype.kind not in "biufc":
+                raise DatasetError(path, f"key {key!r} has unsupported dtype {a.dtype}")
+            if a.ndim < 1:
+                raise DatasetError(path, f"key {key!r} is a scalar; need one row per step")
+            arrays[key] = np.ascontiguousarray(a)
+            lengths[key] = a.shape[0]
+        if len(set(lengths.values())) != 1:
+            raise DatasetError(path, f"keys have different numbers of steps: {lengths}")
+        if next(iter(lengths.values())) < 1:
+            raise DatasetError(path, "an episode needs at least one step")
+        return arrays
+
+    def _check_meta(self, meta: Mapping[str, Any] | None) -> dict[str, Any]:
+        if meta is None:
+            return {}
+        if not isinstance(meta, Mapping):
+            raise DatasetError(
+                self._path, f"episode meta must be a dict, got {type(meta).__name__}"
+            )
+        out = _to_json(dict(meta), "episode meta", self._path)
+        success = out.get("success")
+        if success is not None and not isinstance(success, bool):
+            raise DatasetError(self._path, f"episode meta 'success' must be a bool: {success!r}")
+        return out
+
+    def _create_arrays(self, arrays: dict[str, np.ndarray]) -> None:
+        assert self._data_group is not None
+        for key in sorted(arrays):
+            a = arrays[key]
+            trailing = tuple(a.shape[1:])
+            problem = _known_key_problem(key, trailing, a.dtype)
+            if problem:
+                raise DatasetError(self._path, problem)
+        for key in sorted(arrays):
+            a = arrays[key]
+            trailing = tuple(a.shape[1:])
+            if a.ndim >= 3 and a.dtype == np.uint8:
+                rows = 1
+            else:
+                row_bytes = max(1, a.dtype.itemsize * math.prod(trailing))
+                rows = max(1, min(_VECTOR_CHUNK_ROWS, _VECTOR_CHUNK_BYTES // row_bytes))
+            self._arrays[key] = self._data_group.create_array(
+                key,
+                shape=(0, *trailing),
+                dtype=a.dtype,
+                chunks=(rows, *trailing),
+                compressors=_compressor(),
+                fill_value=False if a.dtype == bool else 0,
+            )
+
+    def _check_against_arrays(self, arrays: dict[str, np.ndarray]) -> None:
+        have, got = set(self._arrays), set(arrays)
+        if have != got:
+            parts = []
+            if have - got:
+                parts.append(f"missing {sorted(have - got)}")
+            if got - have:
+                parts.append(f"unexpected {sorted(got - have)}")
+            raise DatasetError(
+                self._path, f"episode keys do not match the store's: {', '.join(parts)}"
+            )
+        for key, a in arrays.items():
+            arr = self._arrays[key]
+            want = (tuple(arr.shape[1:]), np.dtype(arr.dtype))
+            if (tuple(a.shape[1:]), a.dtype) != want:
+                raise DatasetError(
+                    self._path,
+                    f"key {key!r}: got per-step {tuple(a.shape[1:])} {a.dtype}, "
+                    f"the store has {want[0]} {want[1]}",
+                )
+
+    def add_episode(
+        self, steps: Mapping[str, np.ndarray], meta: Mapping[str, Any] | None = None
+    ) -> int:
+        """Append one episode atomically and return its index.
+
+        ``steps`` maps key -> array with one row per step (axis-0 length T >= 1, the same for
+        every key). The first episode fixes the key set, per-step shapes and dtypes, and
+        later episodes must match them exactly. ``meta`` (JSON-serialisable, e.g.
+        ``{"seed": 3, "success": True}``) is appended to ``attrs["episodes_meta"]``.
+        ``meta["seed"]`` and ``meta["success"]`` are also appended to ``attrs["seeds"]``
+        and ``attrs["episode_success"]`` (None when not given).
+        """
+        self._require_writable()
+        arrays = self._check_steps(steps)
+        meta_json = self._check_meta(meta)
+        self._discard_uncommitted()
+        if not self._arrays:
+            self._create_arrays(arrays)
+        else:
+            self._check_against_arrays(arrays)
+        n_steps = self.n_steps
+        new_steps = n_steps + next(iter(arrays.values())).shape[0]
+        self._write_rows(arrays, n_steps, new_steps)
+        self._write_index(new_steps)
+        self._write_commit_record(new_steps, meta_json)
+        return self._n_episodes - 1
+
+    # The three steps of add_episode, separate so that tests can interrupt between them.
+    def _write_rows(self, arrays: dict[str, np.ndarray], start: int, stop: int) -> None:
+        for key in sorted(arrays):
+            arr = self._arrays[key]
+            arr.resize((stop, *arr.shape[1:]))
+            arr[start:stop] = arrays[key]
+
+    def _write_index(self, new_steps: int) -> None:
+        assert self._ends_array is not None
+        k = self._n_episodes
+        self._ends_array.resize((k + 1,))
+        self._ends_array[k] = new_steps
+
+    def _write_commit_record(self, new_steps: int, meta_json: dict[str, Any]) -> None:
+        attrs = copy.deepcopy(self._attrs)
+        attrs[_COMMIT_ATTR] = {"episodes": self._n_episodes + 1, "steps": new_steps}
+        attrs[_EPISODES_META_ATTR] = [*attrs.get(_EPISODES_META_ATTR, []), meta_json]
+        attrs[_SEEDS_ATTR] = [*attrs.get(_SEEDS_ATTR, []), meta_json.get("seed")]
+        attrs[_SUCCESS_ATTR] = [*attrs.get(_SUCCESS_ATTR, []), meta_json.get("success")]
+        self._root.attrs.put(copy.deepcopy(attrs))  # one atomic file replace: the commit
+        self._attrs = attrs
+        self._ends = np.append(self._ends, np.int64(new_steps))
+        self._n_episodes += 1
+
+    # ------------------------------------------------------------------ reading
+
+    @property
+    def path(self) -> str:
+        return self._path
+
+    @property
+    def is_tacimag(self) -> bool:
+        """True when the store carries tacimag attributes (was written by tacimag)."""
+        return self._is_tacimag
+
+    @property
+    def attrs(self) -> dict[str, Any]:
+        """A copy of the root attributes."""
+        return copy.deepcopy(self._attrs)
+
+    @property
+    def episode_ends(self) -> np.ndarray:
+        """Cumulative lengths of the committed episodes (int64, a copy)."""
+        return self._ends.copy()
+
+    @property
+    def n_steps(self) -> int:
+        return int(self._ends[-1]) if self._ends.shape[0] else 0
+
+    def __len__(self) -> int:
+        return self._n_episodes
+
+    def __iter__(self) -> Iterator[dict[str, np.ndarray]]:
+        for i in range(len(self)):
+            yield self.episode(i)
+
+    def __repr__(self) -> str:
+        kind = "tacimag" if self._is_tacimag else "foreign"
+        return f"<EpisodeStore {self._path!r} ({kind}) episodes={len(self)} steps={self.n_steps}>"
+
+    def __enter__(self) -> EpisodeStore:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        return None
+
+    def keys(self) -> list[str]:
+        """The ``data/`` keys, sorted."""
+        return sorted(self._arrays)
+
+    def _array(self, key: str) -> zarr.Array:
+        try:
+            return self._arrays[key]
+        except KeyError:
+            raise KeyError(f"no key {key!r} in {self._path} (keys: {self.keys()})") from None
+
+    def get(self, key: str) -> LazyArray:
+        """Lazy view of ``data/<key>`` over the committed rows (nothing read until indexed)."""
+        return LazyArray(self._array(key), self.n_steps, key, self._path)
+
+    def episode_slice(self, i: int) -> slice:
+        n = len(self)
+        if not isinstance(i, (int, np.integer)) or isinstance(i, (bool, np.bool_)):
+            raise TypeError(f"episode index must be an int, got {type(i).__name__}")
+        if not -n <= int(i) < n:
+            raise IndexError(f"episode {i} out of range ({n} episodes in {self._path})")
+        i = int(i) % n
+        start = int(self._ends[i - 1]) if i > 0 else 0
+        return slice(start, int(self._ends[i]))
+
+    def episode(self, i: int, keys: list[str] | None = None) -> dict[str, np.ndarray]:
+        """Episode ``i`` (negative counts from the end) as ``{key: array of T rows}``."""
+        sl = self.episode_slice(i)
+        names = self.keys() if keys is None else list(keys)
+        arrays = {k: self._array(k) for k in names}
+        out = {}
+        for k, arr in arrays.items():
+            out[k] = LazyArray(arr, self.n_steps, k, self._path)[sl]
+        return out
+
+    def info(self) -> dict[str, Any]:
+        """JSON-serialisable summary: path, task, episodes, steps, keys, success rate, seeds."""
+        lengths = np.diff(np.concatenate([[0], self._ends])) if len(self) else None
+        success = self._attrs.get(_SUCCESS_ATTR)
+        recorded = (
+            [bool(s) for s in success if isinstance(s, bool)] if isinstance(success, list) else []
+        )
+        seeds = self._attrs.get(_SEEDS_ATTR)
+        return {
+            "path": self._path,
+            "is_tacimag": self._is_tacimag,
+            "schema": self._attrs.get(_SCHEMA_ATTR),
+            "task": self._attrs.get("task"),
+            "episodes": len(self),
+            "steps": self.n_steps,
+            "episode_length": None
+            if lengths is None
+            else {
+                "min": int(lengths.min()),
+                "max": int(lengths.max()),
+                "mean": float(lengths.mean()),
+            },
+            "keys": {
+                k: {
+                    "shape": [int(s) for s in self._arrays[k].shape[1:]],
+                    "dtype": str(np.dtype(self._arrays[k].dtype)),
+                    "chunks": [int(c) for c in self._arrays[k].chunks],
+                }
+                for k in self.keys()
+            },
+            "success_rate": (sum(recorded) / len(recorded)) if recorded else None,
+            "n_success": sum(recorded) if recorded else None,
+            "n_success_recorded": len(recorded),
+            "seeds": list(seeds) if isinstance(seeds, list) else None,
+            "attrs": sorted(k for k in self._attrs if k not in _MANAGED_ATTRS),
+        }

@@ -1,0 +1,148 @@
+"""``pih``: peg-in-hole. A square peg, held in the gripper, goes into a square hole.
+
+Geometry (metres): peg 12 x 12 x 50 mm (30 g); hole 12.8 x 12.8 mm, 20 mm deep,
+in a fixed block (0.4 mm clearance per side, 0.8 mm in all). The hole's position
+is randomised per episode within +-40 mm; the gripper starts 40-70 mm above it
+with up to 30 mm of lateral offset, holding the peg.
+
+Success (keypoint distance, as in ManiFeel): the centre of the peg's bottom face
+lies within 5 mm of the centre of the hole's bottom, i.e. the peg is at least
+15 mm deep in the hole.
+
+Expert (privileged state, reacts to contact): it approaches the hole with a
+2.5-4 mm lateral error in a random direction (more than the clearance, so the
+peg lands on the rim), descends until the physics reports peg-block contact,
+then lifts 3 mm, moves onto the true hole axis and inserts. The moment of
+contact, and so the correction, is what touch shows and the wrist camera barely
+does.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from tacimag.sim.scene import TaskScene
+from tacimag.sim.tasks.base import Expert, Task, move_towards, upright_rotation
+
+PEG_HALF = 0.006
+PEG_HALF_LENGTH = 0.025
+HOLE_HALF = 0.0064
+HOLE_DEPTH = 0.020
+WALL = 0.018
+GRASP_BELOW_TCP = 0.010  # peg centre below the TCP
+SUCCESS_DISTANCE = 0.005
+
+
+class PegInHole(Task):
+    name = "pih"
+    camera = "wrist"
+    uses_gripper = False
+    max_episode_steps = 150
+
+    def scene(self) -> TaskScene:
+        a, w, h = HOLE_HALF, WALL, HOLE_DEPTH
+        walls = []
+        for i, (px, py, sx, sy) in enumerate(
+            [(a + w / 2, 0, w / 2, a + w), (-a - w / 2, 0, w / 2, a + w),
+             (0, a + w / 2, a, w / 2), (0, -a - w / 2, a, w / 2)]
+        ):
+            walls.append(
+                f'<geom class="solid" name="hole_wall{i}" type="box" material="block" '
+                f'pos="{px} {py} {h / 2}" size="{sx} {sy} {h / 2}"/>'
+            )
+        peg = f"""
+    <body name="peg" pos="0 0 0.3">
+      <freejoint name="peg"/>
+      <geom class="solid" name="peg" type="box" size="{PEG_HALF} {PEG_HALF} {PEG_HALF_LENGTH}"
+            mass="0.03" material="peg" friction="0.6 0.02 0.001"/>
+      <geom class="tactile" name="peg_tactile" type="box"
+            size="{PEG_HALF} {PEG_HALF} {PEG_HALF_LENGTH}"/>
+    </body>"""
+        hole = f"""
+    <body name="hole" mocap="true" pos="0 0 0">
+      {''.join(walls)}
+    </body>"""
+        assets = """
+    <material name="block" rgba="0.55 0.42 0.3 1"/>
+    <material name="peg" rgba="0.25 0.5 0.8 1"/>"""
+        return TaskScene(worldbody=peg + hole, assets=assets)
+
+    def reset(self, env, rng: np.random.Generator) -> None:
+        d = env.data
+        hole_xy = rng.uniform(-0.04, 0.04, size=2)
+        d.mocap_pos[env.model.body("hole").mocapid[0]] = [hole_xy[0], hole_xy[1], 0.0]
+        start_xy = hole_xy + rng.uniform(-0.03, 0.03, size=2)
+        start_z = HOLE_DEPTH + PEG_HALF_LENGTH + GRASP_BELOW_TCP + rng.uniform(0.04, 0.07)
+        tcp = np.array([start_xy[0], start_xy[1], start_z])
+        env.set_gripper_pose(tcp, opening=2 * PEG_HALF)
+        peg_adr = env.model.joint("peg").qposadr[0]
+        d.qpos[peg_adr : peg_adr + 3] = tcp - [0.0, 0.0, GRASP_BELOW_TCP]
+        d.qpos[peg_adr + 3 : peg_adr + 7] = [1.0, 0.0, 0.0, 0.0]
+        env.set_finger_target(1.0)
+        env.settle(steps=8)
+
+    def peg_bottom(self, env) -> np.ndarray:
+        d = env.data
+        rot = d.body("peg").xmat.reshape(3, 3)
+        return d.body("peg").xpos - rot[:, 2] * PEG_HALF_LENGTH
+
+    def hole_bottom(self, env) -> np.ndarray:
+        return env.data.mocap_pos[env.model.body("hole").mocapid[0]].copy()
+
+    def success(self, env) -> bool:
+        return bool(np.linalg.norm(self.peg_bottom(env) - self.hole_bottom(env)) < SUCCESS_DISTANCE)
+
+    def privileged_state(self, env) -> dict[str, np.ndarray]:
+        return {
+            "hole_pos": self.hole_bottom(env).astype(np.float32),
+            "peg_pos": env.body_pos("peg").astype(np.float32),
+        }
+
+    def expert(self, env, rng: np.random.Generator) -> Expert:
+        return PegInHoleExpert(self, env, rng)
+
+
+class PegInHoleExpert(Expert):
+    """Approach with a lateral error, touch, correct, insert."""
+
+    def __init__(self, task: PegInHole, env, rng: np.random.Generator):
+        self.task, self.env = task, env
+        angle = rng.uniform(0.0, 2 * np.pi)
+        self.error = rng.uniform(0.0025, 0.004) * np.array([np.cos(angle), np.sin(angle)])
+        self.phase = "approach"
+        self.contact_force = 0.5  # N, peg-block force that counts as touching
+        self.wall_geoms = [f"hole_wall{i}" for i in range(4)]
+
+    def _touching(self) -> bool:
+        return sum(self.env.geom_contact_force("peg", g) for g in self.wall_geoms) > self.contact_force
+
+    def act(self, obs) -> np.ndarray:
+        env, task = self.env, self.task
+        tcp = env.tcp_pos
+        bottom = task.peg_bottom(env)
+        hole = task.hole_bottom(env)
+        offset = tcp - bottom  # where the TCP is relative to the peg's bottom
+        above_rim = HOLE_DEPTH + 0.005
+        if self.phase == "approach":
+            goal_xy = hole[:2] + self.error
+            target = np.array([*goal_xy, above_rim]) + offset
+            step = move_towards(tcp, target, 0.01)
+            if np.linalg.norm(target - tcp) < 0.0015:
+                self.phase = "descend"
+        elif self.phase == "descend":
+            goal_xy = hole[:2] + self.error
+            target = np.array([*goal_xy, bottom[2] - 0.002]) + offset
+            step = move_towards(tcp, target, 0.002)
+            if self._touching() or bottom[2] < HOLE_DEPTH - 0.003:
+                self.phase = "correct"
+                self.correct_z = max(bottom[2], HOLE_DEPTH) + 0.003
+        elif self.phase == "correct":
+            target = np.array([*hole[:2], self.correct_z]) + offset
+            step = move_towards(tcp, target, 0.004)
+            if np.linalg.norm((bottom[:2] - hole[:2])) < 0.0004:
+                self.phase = "insert"
+        else:  # insert
+            target = np.array([*hole[:2], bottom[2] - 0.004]) + offset
+            step = move_towards(tcp, target, 0.003)
+        rotation = upright_rotation(env.tcp_quat)
+        return np.concatenate([step, rotation]).astype(np.float32)
