@@ -181,6 +181,11 @@ def _read_root_attrs_file(path: Path) -> dict | None:
     return attrs if isinstance(attrs, dict) else None
 
 
+def _is_empty_dir(path: str | Path) -> bool:
+    with os.scandir(path) as entries:
+        return next(entries, None) is None
+
+
 def _is_tacimag_dir(path: Path) -> bool:
     if path.is_symlink() or not path.is_dir():
         return False
@@ -372,11 +377,11 @@ class EpisodeStore:
         user_attrs = cls._check_user_attrs(spath, attrs)
 
         if os.path.lexists(p):
-            if mode == "x":
+            if mode == "never":
                 raise DatasetError(spath, "already exists (use mode='overwrite' or mode='append')")
             if p.is_symlink():
                 raise DatasetError(spath, f"refusing to {mode}: path is a symlink")
-            if p.is_dir() and not any(p.iterdir()):
+            if p.is_dir() and _is_empty_dir(p):
                 p.rmdir()  # an empty folder holds nothing to lose
             elif not _is_tacimag_dir(p):
                 what = "folder" if p.is_dir() else "file"
@@ -471,6 +476,14 @@ class EpisodeStore:
                 self._path, f"corrupt zarr metadata in {rel}: {type(e).__name__}: {e}"
             ) from e
 
+    def _child_dirs(self, rel: str) -> list[str]:
+        try:
+            with os.scandir(Path(self._path) / rel) as entries:
+                dirs = [e for e in entries if e.is_dir() and not e.name.startswith(".")]
+                return sorted(e.name for e in dirs if not _is_empty_dir(e.path))
+        except OSError as e:
+            raise DatasetError(self._path, f"cannot list {rel}/: {e.strerror or e}") from e
+
     def _load(self, *, repairing: bool) -> None:
         """Read and validate metadata; with ``repairing``, tolerate a store cut short at
         creation (meta/data missing while no episode is committed)."""
@@ -558,14 +571,13 @@ class EpisodeStore:
         n_steps = self.n_steps
         arrays: dict[str, zarr.Array] = {}
         if data is not None:
-            try:
-                names = sorted(data.array_keys())
-            except Exception as e:
-                raise DatasetError(
-                    path, f"corrupt zarr metadata under data/: {type(e).__name__}: {e}"
-                ) from e
+            # List the children on disk: zarr's own listing skips (with a warning only) a
+            # child whose metadata is corrupt, which would silently hide a key.
+            names = self._child_dirs("data")
             for name in names:
                 arr = self._node(data, name, f"data/{name}")
+                if isinstance(arr, zarr.Group):
+                    continue  # not a per-step array (the replay-buffer layout has none)
                 if len(arr.shape) < 1:
                     raise DatasetError(path, f"data/{name} is a 0-d array")
                 if arr.shape[0] < n_steps:

@@ -11,12 +11,13 @@ A *step* is a dict of numpy arrays holding a subset of::
                            (row 0 drawn at the top), columns along its width
                            (column 0 drawn at the left)
     ee_pos (3,), gripper (1,) [m], action (6,) or (7,)
+    tactile_rgb_right, tactile_ff_right   the second finger's sensor, if any
 
 An *episode* is the same dict with a leading time axis ``T`` on every array.
 
-Shear is drawn image-aligned: +x points right (towards increasing column) and,
-by default, +y points down (towards increasing row); pass ``y_down=False`` to
-:func:`force_field_image` if the sensor frame's y axis points the other way.
+Shear is drawn in the sensor frame of :mod:`tacimag.sensors.gel`: +x points
+right (towards increasing column), +y down (towards increasing row); pass
+``y_down=False`` to :func:`force_field_image` for a y-up convention.
 
 Public API
 ----------
@@ -63,12 +64,15 @@ ABS_NEGLIGIBLE = 1e-6
 #: Arrows shorter than this many pixels are not drawn.
 MIN_ARROW_PX = 2.5
 
-# Panels drawn from a step, in this order, with their labels.
+# Panels drawn from a step, in this order, with their labels. The ``_right``
+# keys are the second finger's sensor (``SimConfig`` with both sensors on).
 _STEP_PANELS = (
     ("rgb_front", "front"),
     ("rgb_wrist", "wrist"),
     ("tactile_rgb", "tactile"),
     ("tactile_ff", "force"),
+    ("tactile_rgb_right", "tactile R"),
+    ("tactile_ff_right", "force R"),
 )
 _SEPARATOR_PX = 2
 _SEPARATOR_RGB = (40, 40, 40)
@@ -292,7 +296,8 @@ def compose_frame(
 
     Panels, in this order where present (missing or ``None`` keys are
     skipped): ``rgb_front``, ``rgb_wrist``, ``tactile_rgb``, ``tactile_ff``
-    (drawn by :func:`force_field_image`), then ``extra_panels`` in their
+    (drawn by :func:`force_field_image`), ``tactile_rgb_right``,
+    ``tactile_ff_right`` (second sensor), then ``extra_panels`` in their
     insertion order. An extra panel is either an ``(H, W, 3)`` uint8 image or
     a float ``(rows, cols, 3)`` force field in newtons (e.g. an "imagined"
     tactile reading). Each panel is resized to ``panel_height`` keeping its
@@ -426,8 +431,15 @@ def _write_mp4(frames: Iterator[np.ndarray], path: Path, fps: float) -> None:
 
 def _write_gif(frames: Iterator[np.ndarray], path: Path, fps: float) -> None:
     import imageio.v3 as iio
+    from PIL import Image
 
-    stack = np.stack(list(frames))
+    # Pillow's default RGB -> palette conversion (median cut) takes ~200 ms for a
+    # 1186x212 frame; fast-octree quantisation first (<= 256 colours) makes the
+    # final conversion lossless and the whole write ~7x faster.
+    octree = Image.Quantize.FASTOCTREE
+    stack = np.stack(
+        [np.asarray(Image.fromarray(f).quantize(256, method=octree).convert("RGB")) for f in frames]
+    )
     # imageio >= 2.28 (pillow plugin): `duration` is per frame in milliseconds
     # (`fps` is deprecated); GIF stores centiseconds, so it is rounded to 10 ms.
     iio.imwrite(path, stack, extension=".gif", duration=1000.0 / fps, loop=0)
@@ -454,7 +466,8 @@ def write_frames(
 
     * ``*.mp4``: H.264 (libx264, yuv420p) via imageio's ffmpeg plugin; odd
       frame sizes are padded by one black row/column.
-    * ``*.gif``: via imageio's pillow plugin, looping forever. GIF delays are
+    * ``*.gif``: via imageio's pillow plugin, looping forever, each frame
+      quantised to its own 256-colour palette (fast octree). GIF delays are
       whole centiseconds, so e.g. 30 fps plays at 1/0.03 s. Pillow merges
       consecutive identical frames into one longer frame, so a reader may see
       fewer frames than were written (the total duration is kept).
@@ -587,7 +600,7 @@ def render_episode(
     extra = dict(extra or {})
     T = _episode_length(episode, extra)
 
-    ff_arrays = [episode.get("tactile_ff")] + [
+    ff_arrays = [episode.get("tactile_ff"), episode.get("tactile_ff_right")] + [
         v for v in extra.values() if v is not None and len(v) and _is_force_field(np.asarray(v[0]))
     ]
     normals = [np.nanmax(np.asarray(a)[..., 0]) for a in ff_arrays if a is not None and len(a)]

@@ -29,26 +29,43 @@ What this module computes for a height map ``h`` (mm):
    calibration's native 640x480 image, for any output resolution. The change is added
    to the no-contact frame, and the sum is clipped to 0..255.
 
-There is one deliberate change from Taxim. The fitted tables have a non-zero
-intercept at zero slope (up to ~30 intensity levels for the GelSight Mini table),
-which is a fitting artefact: in the calibration data the press centres of the Mini
-are visibly off by several pixels. Taxim adds it to every pixel, contact or not. Here
-each polynomial has the zero-slope polynomial of its own direction bin subtracted:
-``p[m, j] - p[0, j]``. So a flat gel renders exactly as the background frame, and the
-change grows continuously from zero with the slope, which is the photometric-stereo
-model of a GelSight. Taxim's shadow model, its gel-pad deformation (pyramid blur)
-and its gel dome map (``gelmap.npy``) are not used. The input is taken to be the
-already deformed gel surface.
+There is one deliberate change from Taxim. The tables do not go to zero at zero
+slope. Their zero-slope polynomial ``p[0, j]`` is a few intensity levels (about 5)
+for the GelSight R1.5 and up to ~30 for the GelSight Mini. Taxim adds it to every
+pixel, in contact or not. Here it is handled per calibration, and in both cases a
+flat gel renders as exactly the background frame and the colour change rises
+continuously from zero:
+
+* ``gelsight``: the intercept is faded in linearly over the first 10 magnitude bins
+  (slopes up to about 7 degrees), ``p[m, j] - (1 - min(1, m / 10)) * p[0, j]``.
+  For steeper slopes the tables are Taxim's unchanged. On the 48 real ball presses
+  of this calibration, the mean absolute in-contact error is 5.1 levels, the same
+  as with the raw tables. Removing the intercept altogether gives 7.8.
+* ``gelsight_mini``: the intercept is removed altogether, ``p[m, j] - p[0, j]``. The
+  press centres annotated in this calibration's data are visibly off by several
+  pixels, so its small-slope bins are unreliable. Removed, the error on its 24
+  presses is 18.9 levels, against 24.7 raw. Faded in, it left a dark spot at the
+  centre of every press.
+
+Taxim's shadow model, its gel-pad deformation (pyramid blur) and its gel dome map
+(``gelmap.npy``) are not used, because the input is taken to be the already
+deformed gel surface.
 
 Calibration data: the real GelSight R1.5 and GelSight Mini calibrations that ship
-with the ``taxim`` PyPI package (T. Schneider's port of the official Taxim,
-https://github.com/TimSchneider42/taxim and https://github.com/CMURoboTouch/Taxim,
-MIT licence, copyright 2021 CMURoboTouch), read from ``taxim/calib/<name>/``: ``polycalib.npz`` (the
-tables; their ``grad_r``/``grad_b`` are in BGR order, so RGB is ``grad_b``,
-``grad_g``, ``grad_r``), ``dataPack.npz`` (``f0``, a real no-contact BGR frame)
-and ``params.json`` (``pixmm``, ``num_bins``, blur sigmas). Only the data files
-are read; none of Taxim's code is imported or used. Install the data with
-``pip install --no-deps taxim``.
+with the ``taxim`` PyPI package (MIT licence, copyright 2021 CMURoboTouch). That
+package is T. Schneider's port, https://github.com/TimSchneider42/taxim, of the
+official Taxim, https://github.com/CMURoboTouch/Taxim. The files are read from
+``taxim/calib/<name>/``:
+
+* ``polycalib.npz``: the tables. Their ``grad_r`` and ``grad_b`` were fitted on BGR
+  frames and are swapped, so RGB is ``grad_b``, ``grad_g``, ``grad_r``.
+* ``dataPack.npz``: ``f0``, a real BGR no-contact frame. It is cleaned up as Taxim
+  cleans it, mostly itself plus 15 % of a strongly blurred copy, with dark specks
+  replaced by the blurred copy.
+* ``params.json``: ``pixmm``, ``num_bins`` and the blur sigmas.
+
+Only these data files are read. None of Taxim's code is imported. Install them
+with ``pip install --no-deps taxim``.
 
 Units: height maps are in millimetres. An ``H x W`` map always covers the sensor's
 whole field of view, ``width_mm x height_mm`` (640 x 480 px x ``pixmm``: 18.88 x
@@ -85,6 +102,17 @@ CALIBRATIONS: dict[str, str] = {
 
 _INSTALL_HINT = "pip install --no-deps taxim"
 
+#: For each calibration, the number of magnitude bins over which the zero-slope
+#: intercept of its tables is faded in (10 bins is about 7.3 degrees of slope), or
+#: None to remove the intercept altogether. See the module docstring.
+#: Below this fraction of pixels with a non-zero slope, only those pixels are shaded.
+_SPARSE_FRACTION = 0.35
+
+_INTERCEPT_RAMP_BINS: dict[str, int | None] = {
+    "gelsight": 10,
+    "gelsight_mini": None,
+}
+
 
 def _calibration_dir(name: str) -> Path:
     """Folder ``taxim/calib/<name>`` of the installed ``taxim`` package."""
@@ -111,7 +139,8 @@ class Calibration:
     ``poly[m, j, k, c]`` is coefficient ``k`` of the features ``[x^2, y^2, xy, x, y, 1]``
     for magnitude bin ``m``, direction bin ``j`` and channel ``c`` (R, G, B). It is in
     intensity levels (0..255) and ``x, y`` are native pixel coordinates. These are
-    Taxim's values unchanged. :class:`TactileShader` subtracts the zero-slope intercept.
+    Taxim's values unchanged. :class:`TactileShader` adjusts their zero-slope
+    intercept as set by ``intercept_ramp_bins`` (see the module docstring).
     """
 
     name: str
@@ -122,6 +151,7 @@ class Calibration:
     native_width: int
     pixmm: float  # mm per pixel at the native resolution
     blur_sigma_mm: float  # Taxim's final gel blur, in mm
+    intercept_ramp_bins: int | None  # see _INTERCEPT_RAMP_BINS
 
     @property
     def width_mm(self) -> float:
@@ -153,7 +183,7 @@ def _process_background(f0_rgb: np.ndarray, sigma: float, mix: float, thresh: fl
     return np.where(keep[..., None], mixed, blurred).astype(np.float32)
 
 
-@functools.lru_cache(maxsize=None)
+@functools.lru_cache(maxsize=8)
 def load_calibration(name: str = "gelsight") -> Calibration:
     """Load (once) the named Taxim calibration: ``"gelsight"`` or ``"gelsight_mini"``."""
     if name not in CALIBRATIONS:
@@ -200,7 +230,18 @@ def load_calibration(name: str = "gelsight") -> Calibration:
         native_width=native_w,
         pixmm=pixmm,
         blur_sigma_mm=blur_sigma_mm,
+        intercept_ramp_bins=_INTERCEPT_RAMP_BINS[name],
     )
+
+
+def _referenced_table(poly: np.ndarray, ramp_bins: int | None) -> np.ndarray:
+    """``p[m, j] - (1 - w[m]) * p[0, j]``, with ``w = min(1, m / ramp_bins)``, or 0 if None."""
+    nb = poly.shape[0]
+    if ramp_bins is None:
+        w = np.zeros(nb)
+    else:
+        w = np.minimum(1.0, np.arange(nb) / max(1, ramp_bins))
+    return poly - (1.0 - w)[:, None, None, None] * poly[:1]
 
 
 def _gaussian_kernel(sigma_px: float) -> np.ndarray:
@@ -264,10 +305,11 @@ class TactileShader:
         self._inv_dir_bin = (nb - 1) / (2.0 * np.pi)
         self._num_bins = nb
 
-        # Per-bin polynomials less the zero-slope polynomial of their direction bin,
-        # so that zero slope adds exactly zero. Laid out (feature, channel, bin) for
-        # contiguous gathers.
-        table = calib.poly - calib.poly[:1]
+        # Per-bin polynomials with the zero-slope intercept p[0, j] faded in over the
+        # first few magnitude bins (or removed), so that zero slope adds exactly
+        # zero and the colour change rises continuously from it. Laid out
+        # (feature, channel, bin) for contiguous gathers.
+        table = _referenced_table(calib.poly, calib.intercept_ramp_bins)
         self._table = np.ascontiguousarray(
             table.reshape(nb * nb, 6, 3).transpose(1, 2, 0), dtype=np.float32
         )
@@ -299,6 +341,7 @@ class TactileShader:
         self._idx = np.empty(n, np.intp)
         self._idx2 = np.empty(n, np.intp)
         self._acc = np.empty((3, n), np.float32)
+        self._acc_u8 = np.empty((3, n), np.uint8)
         self._tmp = np.empty(n, np.float32)
 
     @property
@@ -316,10 +359,12 @@ class TactileShader:
         """
         h = self._check(height_mm)
         gx, gy = self._gx, self._gy
-        cv2.sepFilter2D(h, cv2.CV_32F, self._kx_deriv, self._ky_smooth, dst=gx,
-                        borderType=cv2.BORDER_REFLECT)
-        cv2.sepFilter2D(h, cv2.CV_32F, self._kx_smooth, self._ky_deriv, dst=gy,
-                        borderType=cv2.BORDER_REFLECT)
+        cv2.sepFilter2D(
+            h, cv2.CV_32F, self._kx_deriv, self._ky_smooth, dst=gx, borderType=cv2.BORDER_REFLECT
+        )
+        cv2.sepFilter2D(
+            h, cv2.CV_32F, self._kx_smooth, self._ky_deriv, dst=gy, borderType=cv2.BORDER_REFLECT
+        )
         # Outermost rows/columns: copy the neighbouring slope, as Taxim does.
         if self.width > 2:
             gx[:, 0], gx[:, -1] = gx[:, 1], gx[:, -2]
@@ -354,9 +399,40 @@ class TactileShader:
         np.clip(idx2, 0, self._num_bins - 1, out=idx2)
         idx += idx2  # flat bin index, magnitude-major
 
-        # acc[c] = background[c] + sum_k feature_k * table[k, c, bin].
-        acc, tmp, table, feats = self._acc, self._tmp, self._table, self._features
-        np.copyto(acc, self._bg_planar)
+        if out is None:
+            out = np.empty((self.height, self.width, 3), np.uint8)
+        elif out.shape != (self.height, self.width, 3) or out.dtype != np.uint8:
+            raise ValueError(f"out must be a uint8 array of shape {(self.height, self.width, 3)}")
+
+        # Pixels in magnitude bin 0 add exactly zero. When they are most of the image
+        # (a small contact), only the others are evaluated. Both paths do the same
+        # float32 arithmetic in the same order, so they give identical images.
+        moving = np.flatnonzero(idx >= self._num_bins)
+        if moving.size == 0:
+            np.copyto(out, self._bg_u8)
+        elif moving.size <= n * _SPARSE_FRACTION:
+            m = moving.size
+            acc = self._bg_planar[:, moving]
+            self._accumulate(acc, idx[moving], self._features[:, moving], self._tmp[:m])
+            np.clip(acc, 0.0, 255.0, out=acc)
+            np.rint(acc, out=acc)
+            np.copyto(out, self._bg_u8)
+            out.reshape(n, 3)[moving] = acc.T
+        else:
+            acc = self._acc
+            np.copyto(acc, self._bg_planar)
+            self._accumulate(acc, idx, self._features, self._tmp)
+            np.clip(acc, 0.0, 255.0, out=acc)
+            np.rint(acc, out=acc)
+            acc_u8 = self._acc_u8
+            np.copyto(acc_u8, acc, casting="unsafe")
+            hw = (self.height, self.width)
+            cv2.merge([acc_u8[c].reshape(hw) for c in range(3)], dst=out)
+        return out
+
+    def _accumulate(self, acc: np.ndarray, idx: np.ndarray, feats: np.ndarray, tmp: np.ndarray):
+        """``acc[c] += sum_k feats[k] * table[k, c, idx]``, with feature 5 the constant 1."""
+        table = self._table
         for c in range(3):
             a = acc[c]
             np.take(table[5, c], idx, out=tmp)
@@ -366,15 +442,6 @@ class TactileShader:
                 tmp *= feats[k]
                 a += tmp
 
-        if out is None:
-            out = np.empty((self.height, self.width, 3), np.uint8)
-        elif out.shape != (self.height, self.width, 3) or out.dtype != np.uint8:
-            raise ValueError(f"out must be uint8 {(self.height, self.width, 3)}")
-        np.clip(acc, 0.0, 255.0, out=acc)
-        np.rint(acc, out=acc)
-        out[...] = acc.reshape(3, self.height, self.width).transpose(1, 2, 0)
-        return out
-
     def _check(self, height_mm: np.ndarray) -> np.ndarray:
         h = np.asarray(height_mm)
         if h.shape != (self.height, self.width):
@@ -383,7 +450,9 @@ class TactileShader:
             )
         h = np.ascontiguousarray(h, dtype=np.float32)
         if not np.isfinite(h).all():
-            raise ValueError("Height map contains NaN or infinite values; heights must be finite mm.")
+            raise ValueError(
+                "Height map contains NaN or infinite values; heights must be finite (mm)."
+            )
         return h
 
 

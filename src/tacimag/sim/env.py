@@ -130,7 +130,7 @@ class TacimagEnv(gym.Env):
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
         mujoco.mj_resetData(self.model, self.data)
-        self.task.reset(self, self.np_random)
+        self.task.reset(self, self.np_random, options)
         mujoco.mj_forward(self.model, self.data)
         self._elapsed = 0
         return self._observe(), {"success": bool(self.task.success(self))}

@@ -44,8 +44,12 @@ class Task(ABC):
         """MJCF fragments this task adds to the shared scene."""
 
     @abstractmethod
-    def reset(self, env: TacimagEnv, rng: np.random.Generator) -> None:
-        """Place objects and the gripper; ``env.data`` is freshly reset."""
+    def reset(self, env: TacimagEnv, rng: np.random.Generator, options: dict | None = None) -> None:
+        """Place objects and the gripper; ``env.data`` is freshly reset.
+
+        ``options`` are gymnasium's reset options; a task may document keys that
+        fix parts of the initial state (e.g. ``sorting``'s ``ball``).
+        """
 
     @abstractmethod
     def success(self, env: TacimagEnv) -> bool:

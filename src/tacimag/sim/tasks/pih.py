@@ -67,7 +67,7 @@ class PegInHole(Task):
     <material name="peg" rgba="0.25 0.5 0.8 1"/>"""
         return TaskScene(worldbody=peg + hole, assets=assets)
 
-    def reset(self, env, rng: np.random.Generator) -> None:
+    def reset(self, env, rng: np.random.Generator, options: dict | None = None) -> None:
         d = env.data
         hole_xy = rng.uniform(-0.04, 0.04, size=2)
         d.mocap_pos[env.model.body("hole").mocapid[0]] = [hole_xy[0], hole_xy[1], 0.0]

@@ -82,9 +82,13 @@ class BallSorting(Task):
         )
         return TaskScene(worldbody=ball + bowls, assets=assets, mesh_files=meshes)
 
-    def reset(self, env, rng: np.random.Generator) -> None:
+    def reset(self, env, rng: np.random.Generator, options: dict | None = None) -> None:
+        """Options: ``ball`` = ``golf`` or ``pingpong`` fixes the identity."""
         m, d = env.model, env.data
-        self.identity = "golf" if rng.random() < 0.5 else "pingpong"
+        drawn = "golf" if rng.random() < 0.5 else "pingpong"
+        self.identity = (options or {}).get("ball", drawn)
+        if self.identity not in MASS:
+            raise ValueError(f"ball must be one of {sorted(MASS)}, got {self.identity!r}")
         for kind in MASS:
             m.geom(f"ball_{kind}").group = GROUP_TACTILE if kind == self.identity else HIDDEN_GROUP
         ball = m.body("ball")
