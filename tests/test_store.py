@@ -291,6 +291,15 @@ def test_overwrite_replaces_only_tacimag_stores(tmp_path):
     assert not (path / "stray.partial").exists()
     assert_episode_equal(reopened.episode(0), make_episode(5, 2))
 
+    # A symlink is never deleted through; appending through one is fine.
+    link = tmp_path / "link.zarr"
+    link.symlink_to(path, target_is_directory=True)
+    with pytest.raises(DatasetError, match="symlink"):
+        EpisodeStore.create(link, {"task": "other"}, mode="overwrite")
+    assert len(EpisodeStore.open(path)) == 1
+    EpisodeStore.create(link, {"task": "other"}, mode="append").add_episode(make_episode(6, 2))
+    assert len(EpisodeStore.open(path)) == 2
+
     # overwrite of a missing path simply creates.
     EpisodeStore.create(tmp_path / "new.zarr", ATTRS, mode="overwrite")
     assert len(EpisodeStore.open(tmp_path / "new.zarr")) == 0
@@ -435,39 +444,44 @@ class _Crash(Exception):
     pass
 
 
-def test_interrupt_at_every_store_write(tmp_path, monkeypatch):
-    """Stop the writer at each file write of add_episode in turn (a kill between writes)."""
+def test_interrupt_at_every_file_write(tmp_path, monkeypatch):
+    """Stop the writer at each file write of add_episode in turn, as a kill would.
+
+    Every file write (zarr's LocalStore and the store's own) is a temporary file followed by
+    os.replace; failing the n-th os.replace and every later one leaves the files exactly as
+    a process killed just before that rename would.
+    """
     base = tmp_path / "base.zarr"
     eps = [small_episode(0, 3), small_episode(1, 2)]
     write_store(base, eps)
     new = small_episode(9, 2)
-    orig_set = LocalStore.set
+    orig_replace = os.replace
     state = {"count": 0, "fail_at": None, "inflight": 0}
 
-    async def flaky_set(self, key, value):
+    def flaky_replace(src, dst, *args, **kwargs):
         state["count"] += 1
         if state["fail_at"] is not None and state["count"] >= state["fail_at"]:
-            raise _Crash(key)  # this and every later write fail: the process is "dead"
+            raise _Crash(str(dst))  # this and every later write fail: the process is "dead"
         state["inflight"] += 1
         try:
-            return await orig_set(self, key, value)
+            return orig_replace(src, dst, *args, **kwargs)
         finally:
             state["inflight"] -= 1
 
     def attempt(path: Path, fail_at: int | None) -> bool:
         store = EpisodeStore.create(path, ATTRS, mode="append")
         state.update(count=0, fail_at=fail_at)
-        monkeypatch.setattr(LocalStore, "set", flaky_set)
+        monkeypatch.setattr(os, "replace", flaky_replace)
         try:
             store.add_episode(new, {"seed": 9})
             return False
         except _Crash:
             deadline = time.monotonic() + 5
             while state["inflight"] and time.monotonic() < deadline:
-                time.sleep(0.001)  # let writes already under way land
+                time.sleep(0.001)  # let a rename already under way finish
             return True
         finally:
-            monkeypatch.setattr(LocalStore, "set", orig_set)
+            monkeypatch.setattr(os, "replace", orig_replace)
 
     counting = tmp_path / "count.zarr"
     shutil.copytree(base, counting)
@@ -487,6 +501,11 @@ def test_interrupt_at_every_store_write(tmp_path, monkeypatch):
         if len(store) == 3:
             assert_episode_equal(store.episode(2), new)
         outcomes.append(len(store))
+        # A reader that knows only episode_ends (Diffusion Policy) never sees a torn index:
+        # it sees the two old episodes, or the new one complete as well.
+        ends, lengths = raw_lengths(path)
+        assert list(ends) in ([3, 5], [3, 5, 7]), (fail_at, ends)
+        assert min(lengths.values()) >= ends[-1]
         # Recovery: the next writer continues from the committed state.
         EpisodeStore.create(path, ATTRS, mode="append").add_episode(eps[0], {"seed": 0})
         store = EpisodeStore.open(path)
@@ -494,6 +513,7 @@ def test_interrupt_at_every_store_write(tmp_path, monkeypatch):
         assert_episode_equal(store.episode(-1), eps[0])
         ends, lengths = raw_lengths(path)
         assert set(lengths.values()) == {int(ends[-1])}
+        assert not list(path.rglob("*.partial"))
     # The episode is committed only by (one of) the last writes.
     assert outcomes.count(2) >= n_writes - 2
 

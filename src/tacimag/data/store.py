@@ -8,16 +8,16 @@ read a tacimag store unchanged::
     <path>/
       .zgroup, .zattrs          root group; .zattrs holds the store attributes (below)
       data/<key>                every step of every episode, concatenated along axis 0
-      meta/episode_ends         int64, cumulative episode lengths (episode i is rows
-                                episode_ends[i-1]:episode_ends[i], with episode_ends[-1] = 0)
+      meta/episode_ends         int64, cumulative episode lengths: episode i is rows
+                                episode_ends[i-1]:episode_ends[i] (from 0 for i = 0)
 
 Per-step keys are channel-last, e.g. ``rgb_wrist``/``rgb_front``/``tactile_rgb`` (HxWx3 uint8),
 ``tactile_ff`` (HxWx3 float32 newtons, 10x14x3 for the default sensor), ``ee_pos`` (3 float32),
 ``ee_quat`` (4 float32, wxyz), ``gripper`` (1 float32), ``action`` (6 or 7 float32). A store may
 hold any subset of them plus other keys. The known keys are checked against ``KNOWN_KEYS``
-when the first episode is written. Image-like keys (uint8, ndim >= 3 per row) get chunks of one
-frame; other keys get chunks of up to 1024 rows (at most about 2 MiB each). Everything is
-compressed with Blosc zstd, bit-shuffled.
+when the first episode is written. Image-like keys (uint8 with two or more per-step dimensions)
+get chunks of one frame; other keys get chunks of up to 1024 rows (at most about 2 MiB each).
+Everything is compressed with Blosc zstd, bit-shuffled.
 
 Root attributes (``store.attrs``)
 ---------------------------------
@@ -32,26 +32,37 @@ Root attributes (``store.attrs``)
 Atomic commit
 -------------
 A process killed at any moment in ``add_episode`` must leave every finished episode readable
-and no partial episode visible. zarr's LocalStore writes each file to a temporary name and
-``os.replace``-s it into place, so a single file is never torn. A zarr operation that touches
-several files (a resize, several chunks) can still be cut between files. ``add_episode``
-therefore writes, in this order:
+and no partial episode visible. zarr's LocalStore writes each file to ``<name>.<uuid>.partial``
+and ``os.replace``-s it into place, so a single file is never torn. A zarr operation that
+touches several files (a resize rewrites ``.zarray`` and ``.zattrs``, a write touches one
+file per chunk) can still be cut between files. ``add_episode`` therefore writes in this
+order:
 
 1. the data rows: each ``data/<key>`` is resized to N + T and rows N:N+T are written;
-2. ``meta/episode_ends`` is resized to n + 1 and its new entry written (the index that
-   Diffusion-Policy tools read);
+2. ``meta/episode_ends``: the chunk holding the new entry is written first, past the array's
+   shape, so nothing can see it. Then ``.zarray`` is grown by one entry. That is a single
+   atomic file replace, and it commits the episode for tools that know only the replay-buffer
+   layout (Diffusion Policy). zarr's own ``resize`` followed by a write would leave a
+   trailing 0 if killed in between; see ``_write_index``;
 3. the root ``.zattrs``, holding the new ``tacimag_commit`` record and the episode's meta.
-   This is one file, replaced atomically. **This write is the commit.**
+   This is again one atomic file replace. **This write is the commit for tacimag readers.**
 
-Readers trust the commit record only: ``len(store)`` is ``tacimag_commit["episodes"]``, only
-``episode_ends[:n]`` is used, and only data rows below ``episode_ends[n-1]`` are visible.
-Anything a killed writer left beyond that (longer data arrays, an extra or torn
-``episode_ends`` entry, ``*.partial`` temporary files) is ignored by ``open``. It is removed
-by ``create(..., mode="append")``, by ``repair``, and by the next ``add_episode``, before
-anything new is written. Previously committed rows are never rewritten: growing an array only
-adds rows, and truncation only drops rows past the commit. So a kill cannot damage a finished
-episode. Stores from other tools (no tacimag attrs) have no commit record. For them,
-``episode_ends`` itself is the commit and extra data rows are ignored the same way.
+Readers of a tacimag store trust the commit record: ``len(store)`` is
+``tacimag_commit["episodes"]``, only ``episode_ends[:n]`` is used, and only data rows below
+``episode_ends[n-1]`` are visible. Anything a killed writer left beyond that is ignored by
+``open``: longer data arrays, an extra ``episode_ends`` entry written in the instant between
+steps 2 and 3, or ``*.partial`` files. ``create(..., mode="append")`` and ``repair`` remove
+all of it. The next ``add_episode`` of a writer also drops stale rows and index entries
+before it writes anything new.
+
+Why committed data survive: step 1 only appends rows. A chunk file shared between the old
+and new rows is replaced whole, atomically, by a version holding the same committed rows.
+Truncation only drops chunk files that lie wholly past the committed rows (zarr's shrinking
+``resize``). Every chunk row the growing arrays expose is then written before the commit.
+The commit files (``episode_ends/.zarray``, root ``.zattrs``) are each replaced in one
+rename, so a reader sees either the old or the new state, never a mixture.
+Stores from other tools (no tacimag attrs) have no commit record. For them ``episode_ends``
+is the commit and extra data rows are ignored the same way.
 
 The guarantee covers the process being killed (SIGKILL, crash, exception). zarr does not
 fsync, so after a power loss or OS crash the file system decides what survived.
@@ -68,6 +79,7 @@ import math
 import os
 import re
 import shutil
+import uuid
 from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
@@ -186,8 +198,8 @@ def _is_empty_dir(path: str | Path) -> bool:
         return next(entries, None) is None
 
 
-def _is_tacimag_dir(path: Path) -> bool:
-    if path.is_symlink() or not path.is_dir():
+def _is_tacimag_dir(path: Path, *, follow_symlink: bool = False) -> bool:
+    if (path.is_symlink() and not follow_symlink) or not path.is_dir():
         return False
     attrs = _read_root_attrs_file(path)
     return attrs is not None and isinstance(attrs.get(_SCHEMA_ATTR), int)
@@ -377,26 +389,26 @@ class EpisodeStore:
         user_attrs = cls._check_user_attrs(spath, attrs)
 
         if os.path.lexists(p):
-            if mode == "never":
+            if mode == "x":
                 raise DatasetError(spath, "already exists (use mode='overwrite' or mode='append')")
-            if p.is_symlink():
-                raise DatasetError(spath, f"refusing to {mode}: path is a symlink")
-            if p.is_dir() and _is_empty_dir(p):
-                p.rmdir()  # an empty folder holds nothing to lose
-            elif not _is_tacimag_dir(p):
-                what = "folder" if p.is_dir() else "file"
-                raise DatasetError(
-                    spath, f"refusing to {mode}: existing {what} is not a tacimag store"
-                )
-            elif mode == "append":
+            if mode == "append" and _is_tacimag_dir(p, follow_symlink=True):
                 root = cls._open_root(spath, read_only=False)
                 store = cls(spath, root, writable=True)
                 store._load(repairing=True)
                 store._check_compatible(user_attrs)
                 store._repair()
                 return store
-            else:  # overwrite
+            if p.is_symlink():
+                raise DatasetError(spath, f"refusing to {mode}: path is a symlink")
+            if p.is_dir() and _is_empty_dir(p):
+                p.rmdir()  # an empty folder holds nothing to lose
+            elif mode == "overwrite" and _is_tacimag_dir(p):
                 _remove_tacimag_store(p)
+            else:
+                what = "folder" if p.is_dir() else "file"
+                raise DatasetError(
+                    spath, f"refusing to {mode}: existing {what} is not a tacimag store"
+                )
         try:
             os.makedirs(p)
         except FileExistsError as e:
@@ -429,7 +441,7 @@ class EpisodeStore:
         Diffusion Policy's ReplayBuffer requires. Only tacimag stores are repaired.
         """
         spath = os.fspath(path)
-        if not _is_tacimag_dir(Path(spath)):
+        if not _is_tacimag_dir(Path(spath), follow_symlink=True):
             raise DatasetError(spath, "cannot repair: not a tacimag store")
         store = cls(spath, cls._open_root(spath, read_only=False), writable=True)
         store._load(repairing=True)
@@ -797,10 +809,44 @@ class EpisodeStore:
             arr[start:stop] = arrays[key]
 
     def _write_index(self, new_steps: int) -> None:
-        assert self._ends_array is not None
+        """Add ``new_steps`` to ``meta/episode_ends`` without a torn state for any reader.
+
+        zarr would resize (rewrite ``.zarray``) and then write the chunk: a kill in between
+        would leave a trailing fill value (0) in episode_ends. Instead the chunk holding the
+        new entry is written first, straight to its file and atomically: the array is
+        uncompressed and unfiltered, so a zarr-2 chunk is exactly its little-endian int64
+        bytes, and the entry is invisible while the shape does not include it. Growing
+        ``.zarray`` (one atomic file replace) then exposes it.
+        """
+        arr = self._ends_array
+        assert arr is not None
         k = self._n_episodes
-        self._ends_array.resize((k + 1,))
-        self._ends_array[k] = new_steps
+        md = arr.metadata
+        raw_ok = (
+            getattr(md, "zarr_format", None) == 2
+            and md.compressor is None
+            and not md.filters
+            and md.order == "C"
+            and np.dtype(arr.dtype) == np.dtype("<i8")
+        )
+        if not raw_ok:  # not laid out by this module: let zarr do it
+            arr.resize((k + 1,))
+            arr[k] = new_steps
+            return
+        size = arr.chunks[0]
+        ci = k // size
+        block = np.zeros(size, dtype="<i8")
+        prev = self._ends[ci * size : k]
+        block[: prev.shape[0]] = prev
+        block[k - ci * size] = new_steps
+        chunk = Path(self._path, *arr.path.split("/"), md.encode_chunk_key((ci,)))
+        tmp = chunk.with_name(f"{chunk.name}.{uuid.uuid4().hex}.partial")
+        try:
+            tmp.write_bytes(block.tobytes())
+            os.replace(tmp, chunk)
+        finally:
+            tmp.unlink(missing_ok=True)
+        arr.resize((k + 1,))
 
     def _write_commit_record(self, new_steps: int, meta_json: dict[str, Any]) -> None:
         attrs = copy.deepcopy(self._attrs)

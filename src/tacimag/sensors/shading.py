@@ -333,7 +333,11 @@ class TactileShader:
         self._bg_u8 = _saturate(bg.copy(), None)
         self._bg_u8.flags.writeable = False
 
-        # Scratch buffers.
+        # Scratch buffers; the padded map has room for the kernels' radii.
+        self._pad = (len(self._ky_deriv) // 2, len(self._kx_deriv) // 2)
+        padded_shape = (height + 2 * self._pad[0], width + 2 * self._pad[1])
+        self._padded = np.empty(padded_shape, np.float32)
+        self._filtered = np.empty(padded_shape, np.float32)
         self._gx = np.empty((height, width), np.float32)
         self._gy = np.empty((height, width), np.float32)
         self._f1 = np.empty(n, np.float32)
@@ -355,21 +359,31 @@ class TactileShader:
     def gradients(self, height_mm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Slopes ``(dd/dx, dd/dy)`` of the blurred depth ``d = -h``, in mm/mm.
 
-        The returned arrays are scratch buffers and are overwritten by the next call.
+        The map is extended past its edges by odd reflection (``2 h[0] - h[i]``). A
+        flat map stays exactly flat, and a uniform slope is kept right up to the edge.
+        The returned arrays are scratch buffers, overwritten by the next call.
         """
         h = self._check(height_mm)
+        H, W = self.height, self.width
+        ry, rx = self._pad
+        p = self._padded
+        if H > ry and W > rx:
+            e, b = rx + W, ry + H  # one past the map's last column / row in p
+            p[ry:b, rx:e] = h
+            mid = p[ry:b]
+            np.subtract(2 * mid[:, rx : rx + 1], mid[:, 2 * rx : rx : -1], out=mid[:, :rx])
+            np.subtract(2 * mid[:, e - 1 : e], mid[:, e - 2 : W - 2 : -1], out=mid[:, e:])
+            np.subtract(2 * p[ry : ry + 1], p[2 * ry : ry : -1], out=p[:ry])
+            np.subtract(2 * p[b - 1 : b], p[b - 2 : H - 2 : -1], out=p[b:])
+        else:  # tiny maps: let numpy repeat the reflection
+            pads = ((ry, ry), (rx, rx))
+            p[...] = np.pad(h.astype(np.float32), pads, "reflect", reflect_type="odd")
         gx, gy = self._gx, self._gy
-        cv2.sepFilter2D(
-            h, cv2.CV_32F, self._kx_deriv, self._ky_smooth, dst=gx, borderType=cv2.BORDER_REFLECT
-        )
-        cv2.sepFilter2D(
-            h, cv2.CV_32F, self._kx_smooth, self._ky_deriv, dst=gy, borderType=cv2.BORDER_REFLECT
-        )
-        # Outermost rows/columns: copy the neighbouring slope, as Taxim does.
-        if self.width > 2:
-            gx[:, 0], gx[:, -1] = gx[:, 1], gx[:, -2]
-        if self.height > 2:
-            gy[0, :], gy[-1, :] = gy[1, :], gy[-2, :]
+        fp = self._filtered
+        cv2.sepFilter2D(p, cv2.CV_32F, self._kx_deriv, self._ky_smooth, dst=fp)
+        np.copyto(gx, fp[ry : ry + H, rx : rx + W])
+        cv2.sepFilter2D(p, cv2.CV_32F, self._kx_smooth, self._ky_deriv, dst=fp)
+        np.copyto(gy, fp[ry : ry + H, rx : rx + W])
         return gx, gy
 
     def shade(self, height_mm: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
@@ -448,7 +462,6 @@ class TactileShader:
             raise ValueError(
                 f"Height map has shape {h.shape}; this shader expects {(self.height, self.width)}."
             )
-        h = np.ascontiguousarray(h, dtype=np.float32)
         if not np.isfinite(h).all():
             raise ValueError(
                 "Height map contains NaN or infinite values; heights must be finite (mm)."

@@ -80,7 +80,8 @@ class TacimagEnv(gym.Env):
             mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_ACTUATOR, f"finger_{s}")
             for s in ("left", "right")
         ]
-        sides = ("left", "right") if self.config.sensor_side == "both" else (self.config.sensor_side,)
+        side = self.config.sensor_side
+        sides = ("left", "right") if side == "both" else (side,)
         self.sensors = [_TactileSensor(m, side, self.config) for side in sides]
 
         c = self.config
@@ -239,12 +240,12 @@ class TacimagEnv(gym.Env):
     def geom_contact_force(self, geom_a: str | int, geom_b: str | int | None = None) -> float:
         """Total normal force (N) between geom ``a`` and ``b`` (any geom if None)."""
         m, d = self.model, self.data
-        ga = geom_a if isinstance(geom_a, int) else mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, geom_a)
-        gb = None
-        if geom_b is not None:
-            gb = geom_b if isinstance(geom_b, int) else mujoco.mj_name2id(
-                m, mujoco.mjtObj.mjOBJ_GEOM, geom_b
-            )
+        def geom_id(geom):
+            if geom is None or isinstance(geom, int):
+                return geom
+            return mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, geom)
+
+        ga, gb = geom_id(geom_a), geom_id(geom_b)
         total = 0.0
         for i in range(d.ncon):
             g1, g2 = d.contact.geom[i]

@@ -114,7 +114,8 @@ class PegInHoleExpert(Expert):
         self.wall_geoms = [f"hole_wall{i}" for i in range(4)]
 
     def _touching(self) -> bool:
-        return sum(self.env.geom_contact_force("peg", g) for g in self.wall_geoms) > self.contact_force
+        force = sum(self.env.geom_contact_force("peg", g) for g in self.wall_geoms)
+        return force > self.contact_force
 
     def act(self, obs) -> np.ndarray:
         env, task = self.env, self.task
@@ -139,7 +140,7 @@ class PegInHoleExpert(Expert):
         elif self.phase == "correct":
             target = np.array([*hole[:2], self.correct_z]) + offset
             step = move_towards(tcp, target, 0.004)
-            if np.linalg.norm((bottom[:2] - hole[:2])) < 0.0004:
+            if np.linalg.norm(bottom[:2] - hole[:2]) < 0.0004:
                 self.phase = "insert"
         else:  # insert
             target = np.array([*hole[:2], bottom[2] - 0.004]) + offset

@@ -1,0 +1,38 @@
+#!/usr/bin/env bash
+# Idempotent set-up for a fresh clone: system packages for headless rendering
+# (when missing and we may install them), a virtual environment in .venv, torch
+# pinned to the CPU build (constraints.txt), and the project with its dev tools.
+# Reruns are near-instant: the install is redone only when its inputs change.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+PY=${PYTHON:-python3}
+GL_PACKAGES="libegl1 libegl-mesa0 libgl1-mesa-dri libgles2 libosmesa6"
+
+missing=""
+if command -v dpkg >/dev/null 2>&1; then
+  for pkg in $GL_PACKAGES; do
+    dpkg -s "$pkg" >/dev/null 2>&1 || missing="$missing $pkg"
+  done
+fi
+if [ -n "$missing" ]; then
+  if [ "$(id -u)" = "0" ] && command -v apt-get >/dev/null 2>&1; then
+    echo "setup: installing headless OpenGL packages:$missing"
+    apt-get update -qq >/dev/null && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $missing >/dev/null
+  else
+    echo "setup: warning: missing Debian packages for headless rendering:$missing" >&2
+    echo "setup: install them (sudo apt-get install$missing) if rendering fails" >&2
+  fi
+fi
+
+stamp=.venv/.tacimag-setup
+want=$(cat pyproject.toml constraints.txt scripts/setup.sh | sha256sum | cut -d' ' -f1)
+if [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$want" ] && [ -x .venv/bin/tacimag ]; then
+  exit 0
+fi
+[ -x .venv/bin/python ] || "$PY" -m venv .venv
+echo "setup: installing tacimag and its dependencies into .venv (torch pinned to the CPU build)"
+.venv/bin/python -m pip install -q --upgrade pip 2>&1 | grep -v "^WARNING: Location" || true
+.venv/bin/python -m pip install -q -c constraints.txt -e ".[dev]" 2>&1 | grep -v "^WARNING: Location" || true
+.venv/bin/python -c "import tacimag, torch, mujoco, zarr, taxim" || { echo "setup: install failed" >&2; exit 1; }
+echo "$want" > "$stamp"

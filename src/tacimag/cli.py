@@ -1,0 +1,199 @@
+"""The ``tacimag`` command.
+
+Every subcommand reports bad input as one line, ``tacimag: error: ...``, and
+exits with status 2, leaving existing files untouched.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+
+def _add_sim_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--preset", default="quick", choices=["quick", "paper"],
+                   help="simulator resolutions: quick (default) or paper")
+    p.add_argument("--camera-size", type=int, nargs=2, metavar=("H", "W"),
+                   help="override the camera resolution")
+    p.add_argument("--tactile-size", type=int, nargs=2, metavar=("H", "W"),
+                   help="override the TacRGB resolution")
+    p.add_argument("--sensor-side", choices=["left", "right", "both"],
+                   help="which finger carries the tactile sensor")
+    p.add_argument("--calibration", choices=["gelsight", "gelsight_mini"],
+                   help="Taxim calibration for TacRGB shading")
+
+
+def _sim_overrides(args) -> dict:
+    out = {}
+    if args.camera_size:
+        out["camera_height"], out["camera_width"] = args.camera_size
+    if args.tactile_size:
+        out["tactile_height"], out["tactile_width"] = args.tactile_size
+    if args.sensor_side:
+        out["sensor_side"] = args.sensor_side
+    if args.calibration:
+        out["calibration"] = args.calibration
+    return out
+
+
+def cmd_collect(args) -> int:
+    from tqdm import tqdm
+
+    from tacimag.data.collect import collect, expert_success_rate
+
+    if args.overwrite and args.append:
+        raise ValueError("--overwrite and --append exclude each other")
+    mode = "overwrite" if args.overwrite else "append" if args.append else "x"
+    total = args.episodes
+    if mode == "append":
+        from tacimag.data import EpisodeStore
+
+        total = max(0, total - len(EpisodeStore.open(args.out)))
+    with tqdm(total=total, desc=f"collect {args.task}", unit="ep") as bar:
+        store = collect(args.task, args.episodes, args.out, seed=args.seed,
+                        workers=args.workers, mode=mode, preset=args.preset,
+                        keep_failures=args.keep_failures, progress=bar.update,
+                        **_sim_overrides(args))
+    rate = expert_success_rate(store)
+    rate_text = f", expert success {rate:.0%}" if rate is not None else ""
+    print(f"wrote {len(store)} episodes, {store.n_steps} steps to {args.out}{rate_text}")
+    return 0
+
+
+def cmd_info(args) -> int:
+    from tacimag.data import EpisodeStore
+    from tacimag.data.collect import expert_success_rate
+    from tacimag.data.info import format_info
+
+    store = EpisodeStore.open(args.path)
+    info = store.info()
+    rate = expert_success_rate(store)
+    if rate is not None:
+        info["expert_success_rate"] = rate
+    print(json.dumps(info, indent=2) if args.json else format_info(info))
+    return 0
+
+
+def cmd_render(args) -> int:
+    from tacimag.data import EpisodeStore
+    from tacimag.evaluation.video import render_episode
+
+    store = EpisodeStore.open(args.path)
+    if not 0 <= args.episode < len(store):
+        raise ValueError(
+            f"{args.path} has episodes 0..{len(store) - 1}; got --episode {args.episode}"
+        )
+    episode = store.episode(args.episode)
+    out = render_episode(episode, args.out, fps=args.fps, overwrite=args.overwrite)
+    print(f"wrote {out}")
+    return 0
+
+
+def cmd_bench(args) -> int:
+    if args.what == "sim":
+        from tacimag.sim.bench import bench_sim, format_bench_sim
+
+        result = bench_sim(args.task, args.preset, steps=args.steps)
+        print(json.dumps(result, indent=2) if args.json else format_bench_sim(result))
+        return 0
+    raise ValueError(f"unknown benchmark {args.what!r}")
+
+
+def cmd_demo(args) -> int:
+    """For now: a few expert demonstrations of pih and a preview video."""
+    from tqdm import tqdm
+
+    from tacimag.data.collect import collect, expert_success_rate
+    from tacimag.evaluation.video import render_episode
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    data = out / f"{args.task}.zarr"
+    with tqdm(total=args.episodes, desc=f"collect {args.task}", unit="ep") as bar:
+        # the demo owns its folder: rerunning it regenerates the same files
+        store = collect(args.task, args.episodes, str(data), seed=0, workers=args.workers,
+                        mode="overwrite" if data.exists() else "x", progress=bar.update)
+    video = render_episode(store.episode(0), out / f"{args.task}_episode0.mp4", overwrite=True)
+    rate = expert_success_rate(store)
+    print(f"dataset: {data} ({len(store)} episodes, {store.n_steps} steps, "
+          f"expert success {rate:.0%})")
+    print(f"preview: {video}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="tacimag",
+        description="Touch-informed manipulation without a tactile sensor at deployment.",
+    )
+    from tacimag import __version__
+
+    parser.add_argument("--version", action="version", version=f"tacimag {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("collect", help="collect scripted-expert demonstrations into a zarr store")
+    p.add_argument("--task", required=True)
+    p.add_argument("--episodes", type=int, required=True,
+                   help="episodes the store holds when done (with --append: the missing ones)")
+    p.add_argument("--out", required=True, help="zarr store to write (e.g. data/pih.zarr)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--workers", type=int, default=1)
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--overwrite", action="store_true", help="replace an existing tacimag store")
+    g.add_argument("--append", action="store_true", help="add episodes to an existing store")
+    p.add_argument("--keep-failures", action="store_true",
+                   help="also store episodes where the expert failed")
+    _add_sim_options(p)
+    p.set_defaults(func=cmd_collect)
+
+    p = sub.add_parser("info", help="describe a dataset")
+    p.add_argument("path")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_info)
+
+    p = sub.add_parser("render", help="render an episode: cameras, TacRGB and TacFF side by side")
+    p.add_argument("path")
+    p.add_argument("--episode", type=int, default=0)
+    p.add_argument("--out", required=True, help=".mp4, .gif, or a folder for PNG frames")
+    p.add_argument("--fps", type=int, default=20)
+    p.add_argument("--overwrite", action="store_true")
+    p.set_defaults(func=cmd_render)
+
+    p = sub.add_parser("bench", help="benchmarks")
+    p.add_argument("what", choices=["sim"])
+    p.add_argument("--task", default="pih")
+    p.add_argument("--preset", default="quick", choices=["quick", "paper"])
+    p.add_argument("--steps", type=int, default=400)
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_bench)
+
+    p = sub.add_parser("demo", help="the main job (for now: collect a few demos, render a preview)")
+    p.add_argument("--task", default="pih")
+    p.add_argument("--episodes", type=int, default=5)
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--out", default="runs/demo")
+    p.set_defaults(func=cmd_demo)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    from tacimag.data.store import DatasetError
+    from tacimag.sim.gl import RenderingUnavailable
+
+    try:
+        return args.func(args)
+    except (ValueError, DatasetError, FileExistsError, FileNotFoundError, RenderingUnavailable,
+            RuntimeError) as exc:
+        message = " ".join(str(exc).split())
+        print(f"tacimag: error: {message}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("tacimag: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
