@@ -46,8 +46,10 @@ def test_output_dtype_and_shape(shape):
     assert bg.dtype == np.uint8 and bg.shape == (*shape, 3)
 
 
+@pytest.mark.parametrize("sparse_fraction", [-1.0, 1.1])  # force the dense / sparse path
 @pytest.mark.parametrize("calib", CALIBS)
-def test_sphere_press_changes_contact_only(calib):
+def test_sphere_press_changes_contact_only(calib, sparse_fraction, monkeypatch):
+    monkeypatch.setattr(shading, "_SPARSE_FRACTION", sparse_fraction)
     h, r2 = sphere(240, 320, calib, radius=5.0, depth=0.6)
     img = shade_height_map(h, calib)
     bg = background(240, 320, calib)
@@ -154,6 +156,23 @@ def test_both_calibrations_load_and_differ():
     h, _ = sphere(120, 160)
     assert mad(shade_height_map(h, "gelsight"), shade_height_map(h, "gelsight_mini")) > 10.0
     assert load_calibration("gelsight") is a  # cached
+
+
+@pytest.mark.parametrize("calib", CALIBS)
+def test_tables_add_zero_at_zero_slope(calib):
+    c = load_calibration(calib)
+    table = shading._referenced_table(c.poly, c.intercept_ramp_bins)
+    assert np.all(table[0] == 0.0)
+    assert np.abs(c.poly[0]).max() > 1.0  # Taxim's own tables do not
+    if c.intercept_ramp_bins is None:
+        np.testing.assert_allclose(table[7], c.poly[7] - c.poly[0])
+    else:  # Taxim's tables unchanged above the ramp
+        assert np.array_equal(table[c.intercept_ramp_bins :], c.poly[c.intercept_ramp_bins :])
+
+
+def test_uniform_press_is_background():
+    """A uniformly pressed gel (no slope) looks like the untouched one."""
+    assert np.array_equal(shade_height_map(np.full((60, 80), -0.3)), background(60, 80))
 
 
 def test_sparse_and_dense_paths_agree(monkeypatch):

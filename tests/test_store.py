@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import json
 import os
 import shutil
@@ -9,12 +10,14 @@ import signal
 import subprocess
 import sys
 import textwrap
+import threading
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 import zarr
+from zarr.core.sync import sync as zarr_sync
 from zarr.storage import LocalStore
 
 from tacimag.data import DatasetError, EpisodeStore
@@ -444,6 +447,13 @@ class _Crash(Exception):
     pass
 
 
+async def _settle() -> None:
+    """Wait until every other task on zarr's event loop has finished."""
+    me = asyncio.current_task()
+    while others := [t for t in asyncio.all_tasks() if t is not me and not t.done()]:
+        await asyncio.gather(*others, return_exceptions=True)
+
+
 def test_interrupt_at_every_file_write(tmp_path, monkeypatch):
     """Stop the writer at each file write of add_episode in turn, as a kill would.
 
@@ -458,15 +468,19 @@ def test_interrupt_at_every_file_write(tmp_path, monkeypatch):
     orig_replace = os.replace
     state = {"count": 0, "fail_at": None, "inflight": 0}
 
+    lock = threading.Lock()  # zarr writes from several threads at once
+
     def flaky_replace(src, dst, *args, **kwargs):
-        state["count"] += 1
-        if state["fail_at"] is not None and state["count"] >= state["fail_at"]:
-            raise _Crash(str(dst))  # this and every later write fail: the process is "dead"
-        state["inflight"] += 1
+        with lock:
+            state["count"] += 1
+            if state["fail_at"] is not None and state["count"] >= state["fail_at"]:
+                raise _Crash(str(dst))  # this and every later write fail: the process is "dead"
+            state["inflight"] += 1
         try:
             return orig_replace(src, dst, *args, **kwargs)
         finally:
-            state["inflight"] -= 1
+            with lock:
+                state["inflight"] -= 1
 
     def attempt(path: Path, fail_at: int | None) -> bool:
         store = EpisodeStore.create(path, ATTRS, mode="append")
@@ -476,9 +490,18 @@ def test_interrupt_at_every_file_write(tmp_path, monkeypatch):
             store.add_episode(new, {"seed": 9})
             return False
         except _Crash:
+            # The first failed write aborts add_episode, but sibling writes zarr started in
+            # the same gather are still pending on its event loop. Let them run (and fail)
+            # while the failing os.replace is still installed, as if the process were dead.
+            zarr_sync(_settle())
             deadline = time.monotonic() + 5
-            while state["inflight"] and time.monotonic() < deadline:
+            while time.monotonic() < deadline:
+                with lock:
+                    if not state["inflight"]:
+                        break
                 time.sleep(0.001)  # let a rename already under way finish
+            else:
+                raise AssertionError("a file write did not finish")
             return True
         finally:
             monkeypatch.setattr(os, "replace", orig_replace)

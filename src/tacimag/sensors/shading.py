@@ -105,13 +105,14 @@ _INSTALL_HINT = "pip install --no-deps taxim"
 #: For each calibration, the number of magnitude bins over which the zero-slope
 #: intercept of its tables is faded in (10 bins is about 7.3 degrees of slope), or
 #: None to remove the intercept altogether. See the module docstring.
-#: Below this fraction of pixels with a non-zero slope, only those pixels are shaded.
-_SPARSE_FRACTION = 0.35
-
 _INTERCEPT_RAMP_BINS: dict[str, int | None] = {
     "gelsight": 10,
     "gelsight_mini": None,
 }
+
+#: Below this fraction of pixels with a non-zero slope, only those pixels are shaded
+#: (measured break-even of the two paths on a 2-core machine).
+_SPARSE_FRACTION = 0.3
 
 
 def _calibration_dir(name: str) -> Path:
@@ -252,14 +253,11 @@ def _gaussian_kernel(sigma_px: float) -> np.ndarray:
     return k / k.sum()
 
 
-def _saturate(img: np.ndarray, out: np.ndarray | None) -> np.ndarray:
-    """Clip to 0..255 and round to nearest, in place, then cast to uint8."""
+def _saturate(img: np.ndarray) -> np.ndarray:
+    """Clip to 0..255 and round to nearest (in place), as uint8. As :meth:`shade` does."""
     np.clip(img, 0.0, 255.0, out=img)
     np.rint(img, out=img)
-    if out is None:
-        return img.astype(np.uint8)
-    out[...] = img
-    return out
+    return img.astype(np.uint8)
 
 
 class TactileShader:
@@ -330,7 +328,7 @@ class TactileShader:
         bg = cv2.resize(np.asarray(calib.background), (width, height), interpolation=interp)
         bg = bg.astype(np.float32).reshape(height, width, 3)
         self._bg_planar = np.ascontiguousarray(bg.transpose(2, 0, 1).reshape(3, n))
-        self._bg_u8 = _saturate(bg.copy(), None)
+        self._bg_u8 = _saturate(bg.copy())
         self._bg_u8.flags.writeable = False
 
         # Scratch buffers; the padded map has room for the kernels' radii.
@@ -491,7 +489,9 @@ def shade_height_map(height_mm: np.ndarray, calibration: str = "gelsight") -> np
     ``height_mm`` is ``H x W`` at any resolution and covers the whole field of view.
     Values are in mm: 0 is the undeformed gel surface and negative values are pressed
     into the gel. Returns uint8 ``H x W x 3`` RGB. A zero map gives exactly
-    :func:`background`.
+    :func:`background`. One cached :class:`TactileShader` per shape and calibration
+    is reused, so do not call this from several threads at once; give each thread
+    its own :class:`TactileShader` instead.
     """
     h = _validate_shape(height_mm)
     if calibration not in CALIBRATIONS:

@@ -1,0 +1,118 @@
+"""Configuration of the tactile imagination model (stage 1), with presets.
+
+``quick`` fits a 2-core CPU (small conv encoder, small denoisers, low internal
+TacRGB resolution); ``paper`` follows the paper's settings (ResNet-18-GN on
+the camera image, the authors' optimiser and EMA) for GPUs.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, fields, replace
+
+MODALITIES = ("tacff", "tacrgb")
+DATASET_KEY = {"tacff": "tactile_ff", "tacrgb": "tactile_rgb"}
+
+
+@dataclass(frozen=True)
+class ImaginationConfig:
+    """Stage-1 model and training settings.
+
+    Model:
+        modality: ``tacff`` (10x14x3 force field) or ``tacrgb`` (sensor image).
+        camera: dataset key of the conditioning camera; ``None`` = the task's
+            camera recorded in the dataset (wrist for contact tasks, front for
+            sorting).
+        encoder: ``small`` (CPU) or ``resnet18`` (ResNet-18 with GroupNorm).
+        crop: random-crop size (training) / centre-crop (inference), as a
+            fraction of the camera image side.
+        n_obs_steps: observation steps conditioned on (the paper uses 1).
+        block_channels: U-Net widths per level.
+        tacrgb_size: internal (H, W) at which TacRGB is generated; results
+            are resized to the sensor's resolution.
+        tacrgb_unshuffle: space-to-depth factor before the TacRGB U-Net.
+        prediction_type: ``epsilon`` (the paper's text) or ``sample`` (the
+            authors' code).
+        num_train_timesteps / num_inference_steps: DDPM steps / DDIM steps.
+    Training:
+        steps, batch_size, lr, weight_decay, warmup_steps, ema_power,
+        mixed_precision (``no`` | ``bf16``), val_every, checkpoint_every,
+        val_fraction (held-out episodes), seed.
+    """
+
+    modality: str = "tacff"
+    camera: str | None = None
+    encoder: str = "small"
+    crop: float = 0.9
+    n_obs_steps: int = 1
+    block_channels: tuple[int, ...] = (32, 64)
+    tacrgb_size: tuple[int, int] = (64, 80)
+    tacrgb_unshuffle: int = 4
+    prediction_type: str = "epsilon"
+    num_train_timesteps: int = 100
+    num_inference_steps: int = 10
+    state_embed_dim: int = 64
+
+    steps: int = 3000
+    batch_size: int = 64
+    lr: float = 3e-4
+    weight_decay: float = 1e-6
+    warmup_steps: int = 200
+    ema_power: float = 0.75
+    mixed_precision: str = "no"
+    val_every: int = 250
+    checkpoint_every: int = 250
+    val_fraction: float = 0.1
+    seed: int = 0
+    extra: dict = field(default_factory=dict)
+
+    @classmethod
+    def quick(cls, modality: str = "tacff", **overrides) -> ImaginationConfig:
+        base = cls(modality=modality)
+        if modality == "tacrgb":
+            base = replace(base, block_channels=(32, 64, 128), steps=3000)
+        return replace(base, **overrides)
+
+    @classmethod
+    def paper(cls, modality: str = "tacff", **overrides) -> ImaginationConfig:
+        base = cls(
+            modality=modality, encoder="resnet18", block_channels=(64, 128, 256)
+            if modality == "tacrgb" else (64, 128), tacrgb_size=(120, 160), tacrgb_unshuffle=4,
+            prediction_type="sample", steps=50000, batch_size=64, lr=1e-4, warmup_steps=500,
+            mixed_precision="bf16", val_every=2000, checkpoint_every=2000,
+        )
+        return replace(base, **overrides)
+
+    @classmethod
+    def preset(cls, name: str, modality: str, **overrides) -> ImaginationConfig:
+        presets = {"quick": cls.quick, "paper": cls.paper}
+        if name not in presets:
+            raise ValueError(f"unknown preset {name!r}; choose one of {sorted(presets)}")
+        return presets[name](modality, **overrides)
+
+    def validate(self) -> None:
+        if self.modality not in MODALITIES:
+            raise ValueError(f"modality must be one of {MODALITIES}, got {self.modality!r}")
+        if self.prediction_type not in ("epsilon", "sample"):
+            raise ValueError("prediction_type must be 'epsilon' or 'sample'")
+        if self.n_obs_steps != 1:
+            raise ValueError("only n_obs_steps=1 (the paper's setting) is implemented")
+        if self.mixed_precision not in ("no", "bf16"):
+            raise ValueError("mixed_precision must be 'no' or 'bf16'")
+        h, w = self.tacrgb_size
+        if h % self.tacrgb_unshuffle or w % self.tacrgb_unshuffle:
+            raise ValueError(f"tacrgb_size {self.tacrgb_size} not divisible by unshuffle")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict) -> ImaginationConfig:
+        known = {f.name for f in fields(cls)}
+        unknown = set(data) - known
+        if unknown:
+            raise ValueError(f"unknown imagination config field(s): {sorted(unknown)}")
+        values = dict(data)
+        for key in ("block_channels", "tacrgb_size"):
+            if key in values:
+                values[key] = tuple(values[key])
+        return cls(**values)

@@ -1,0 +1,786 @@
+"""Fidelity metrics: imagined vs real tactile observations on held-out episodes.
+
+Two representations are scored:
+
+* **TacFF**, ``N x 10 x 14 x 3`` float32 newtons, channels ``[normal, shear_x,
+  shear_y]``: :func:`force_direction_cosine` (direction of the per-cell force
+  vector) and :func:`force_field_errors` (per-cell MAE, per-frame total normal
+  force MAE, contact/no-contact accuracy).
+* **TacRGB**, ``N x H x W x 3`` images (uint8, or float in [0, 1]): :func:`ssim`,
+  :func:`contact_region_ssim`, :func:`psnr` and, when its weights are on this
+  machine, :func:`lpips` (AlexNet).
+
+:func:`baseline_predictions` gives the trivial floors ("zero force" or
+"background image", and "training mean"); :func:`fidelity_report` scores a model
+and both floors into one JSON-ready dict and :func:`format_markdown_table` prints
+it. Everything is NumPy / OpenCV except LPIPS, which imports torch lazily and
+never downloads anything.
+
+Images: uint8 arrays are divided by 255; floating-point arrays are taken to be in
+[0, 1] already. A single ``H x W x 3`` image counts as a batch of one.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import math
+import os
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+__all__ = [
+    "DEFAULT_CONTACT_NORMAL_N",
+    "DEFAULT_PIXEL_THRESHOLD",
+    "DEFAULT_MASK_DILATE_PX",
+    "DEFAULT_RELATIVE_FORCE_THRESHOLD",
+    "PSNR_CAP_DB",
+    "force_direction_cosine",
+    "force_field_errors",
+    "ssim_map",
+    "ssim_per_image",
+    "ssim",
+    "contact_mask",
+    "contact_region_ssim",
+    "psnr_per_image",
+    "psnr",
+    "lpips_weight_candidates",
+    "lpips_available",
+    "lpips",
+    "baseline_predictions",
+    "fidelity_report",
+    "format_markdown_table",
+]
+
+# --- defaults (quoted in the docs; change them here only) -------------------------
+DEFAULT_RELATIVE_FORCE_THRESHOLD = 0.05  # fraction of the max real cell magnitude
+FORCE_ZERO_EPS_N = 1e-6  # an imagined cell vector this short counts as cosine 0
+DEFAULT_CONTACT_NORMAL_N = 0.05  # total normal force (N) above which a frame is in contact
+DEFAULT_PIXEL_THRESHOLD = 5.0  # 0..255; real-vs-background difference for contact pixels
+DEFAULT_MASK_DILATE_PX = 3  # radius (px) of the elliptical dilation of the contact mask
+PSNR_CAP_DB = 100.0  # PSNR of identical images (and the cap for all images)
+
+SSIM_SIGMA = 1.5
+SSIM_WIN = 11  # 2 * int(3.5 * sigma + 0.5) + 1, the window scikit-image uses for sigma 1.5
+SSIM_K1 = 0.01
+SSIM_K2 = 0.03
+_SSIM_PAD = (SSIM_WIN - 1) // 2
+_SSIM_CHUNK = 32  # images per vectorised step (bounds the float32 temporaries)
+
+
+# =================================================================================
+# TacFF
+# =================================================================================
+def _force_pair(real, imagined) -> tuple[np.ndarray, np.ndarray]:
+    r = np.asarray(real, dtype=np.float64)
+    i = np.asarray(imagined, dtype=np.float64)
+    if r.shape != i.shape:
+        raise ValueError(f"real {r.shape} and imagined {i.shape} differ in shape")
+    if r.ndim < 2 or r.shape[-1] != 3:
+        raise ValueError(f"force fields must be (..., 3) [normal, shear_x, shear_y], got {r.shape}")
+    if r.ndim == 3:  # one frame
+        r, i = r[None], i[None]
+    return r.reshape(len(r), -1, 3), i.reshape(len(i), -1, 3)
+
+
+def force_direction_cosine(real, imagined, threshold: float | None = None, *,
+                           relative: float = DEFAULT_RELATIVE_FORCE_THRESHOLD) -> dict:
+    """Mean cosine similarity of the per-cell force vectors, over real contact cells.
+
+    Definition. For every frame ``t`` and taxel cell ``c`` let ``r = real[t, c]`` and
+    ``m = imagined[t, c]`` be the 3-vectors ``[normal, shear_x, shear_y]`` in newtons.
+    A cell is *evaluated* when its REAL magnitude ``|r|`` (Euclidean norm of the
+    3-vector) is strictly greater than the threshold ``tau``:
+
+    * ``threshold=None`` (default): ``tau = relative * max |r|`` over all cells of all
+      frames of the evaluated set (``relative`` = 0.05, i.e. 5 % of the largest real
+      cell force);
+    * ``threshold=x``: ``tau = x`` newtons (absolute).
+
+    The cell's score is ``cos = (r . m) / (|r| |m|)``, clipped to [-1, 1]; a cell
+    whose imagined vector is (numerically) zero, ``|m| <= 1e-6`` N, scores 0 (no
+    direction predicted counts as uncorrelated, not as undefined). The metric is
+    the plain mean of the cell scores pooled over all evaluated cells of all
+    frames, so every evaluated cell weighs the same. A frame is *in contact* when
+    at least one of its cells is evaluated; frames not in contact contribute
+    nothing. If no cell passes (e.g. an all-zero real set) the cosine is NaN.
+
+    Args:
+        real, imagined: ``(N, 10, 14, 3)`` (or any ``(N, ..., 3)``; one frame
+            ``(10, 14, 3)`` is a batch of one), newtons.
+        threshold: absolute threshold in newtons, or None for the relative rule.
+        relative: fraction of the max real magnitude used when ``threshold`` is None.
+
+    Returns:
+        ``{"cosine": mean cell score (float, NaN if no cell), "n_cells": number of
+        evaluated cells, "n_frames": frames in contact, "threshold_n": tau}``.
+    """
+    r, m = _force_pair(real, imagined)
+    r_mag = np.linalg.norm(r, axis=-1)
+    m_mag = np.linalg.norm(m, axis=-1)
+    if threshold is None:
+        tau = float(relative) * float(r_mag.max()) if r_mag.size else 0.0
+    else:
+        tau = float(threshold)
+        if tau < 0:
+            raise ValueError(f"threshold must be >= 0 newtons, got {threshold}")
+    sel = r_mag > tau
+    n_cells = int(sel.sum())
+    n_frames = int(sel.any(axis=1).sum())
+    if n_cells == 0:
+        return {"cosine": float("nan"), "n_cells": 0, "n_frames": 0, "threshold_n": tau}
+    dot = np.einsum("ij,ij->i", r[sel], m[sel])
+    rm, mm = r_mag[sel], m_mag[sel]
+    nonzero = mm > FORCE_ZERO_EPS_N
+    cos = np.zeros(n_cells)
+    cos[nonzero] = np.clip(dot[nonzero] / (rm[nonzero] * mm[nonzero]), -1.0, 1.0)
+    return {"cosine": float(cos.mean()), "n_cells": n_cells, "n_frames": n_frames,
+            "threshold_n": tau}
+
+
+def force_field_errors(real, imagined, threshold: float = DEFAULT_CONTACT_NORMAL_N) -> dict:
+    """Magnitude errors of an imagined force field and its contact/no-contact call.
+
+    Definitions (``real``, ``imagined``: ``(N, 10, 14, 3)`` newtons):
+
+    * ``mae_n``: mean absolute error over all frames, cells and the three channels
+      ``[normal, shear_x, shear_y]``, in newtons (per-cell, per-channel).
+    * ``total_normal_mae_n``: the total normal force of a frame is the sum of the
+      normal channel over its 140 cells; this is the mean over frames of
+      ``|total_real - total_imagined|``, in newtons.
+    * ``contact_accuracy``: a frame is *in contact* when its total normal force is
+      strictly greater than ``threshold`` newtons (default 0.05 N); the fraction of
+      frames where the imagined contact state equals the real one.
+
+    Returns:
+        ``{"mae_n", "total_normal_mae_n", "contact_accuracy", "contact_threshold_n",
+        "n_frames", "n_contact_frames_real", "n_contact_frames_imagined"}``.
+    """
+    r, m = _force_pair(real, imagined)
+    tr = r[..., 0].sum(axis=1)
+    tm = m[..., 0].sum(axis=1)
+    cr = tr > float(threshold)
+    cm = tm > float(threshold)
+    return {
+        "mae_n": float(np.abs(r - m).mean()),
+        "total_normal_mae_n": float(np.abs(tr - tm).mean()),
+        "contact_accuracy": float((cr == cm).mean()),
+        "contact_threshold_n": float(threshold),
+        "n_frames": len(r),
+        "n_contact_frames_real": int(cr.sum()),
+        "n_contact_frames_imagined": int(cm.sum()),
+    }
+
+
+# =================================================================================
+# TacRGB
+# =================================================================================
+def _as_batch(x) -> np.ndarray:
+    """(N, H, W, C) array; a single (H, W, C) image becomes a batch of one."""
+    x = np.asarray(x)
+    if x.ndim == 3:
+        x = x[None]
+    if x.ndim != 4:
+        raise ValueError(f"images must be (N, H, W, C) or (H, W, C), got shape {x.shape}")
+    if x.dtype != np.uint8 and not np.issubdtype(x.dtype, np.floating):
+        raise TypeError(f"images must be uint8 (0..255) or float (0..1), got {x.dtype}")
+    return x
+
+
+def _unit(x: np.ndarray) -> np.ndarray:
+    """float32 in [0, 1]: uint8 / 255, floats as they are."""
+    if x.dtype == np.uint8:
+        return x.astype(np.float32) * np.float32(1.0 / 255.0)
+    return x.astype(np.float32, copy=False)
+
+
+def _unit64(x: np.ndarray) -> np.ndarray:
+    """float64 in [0, 1] (for exact error sums)."""
+    return x / 255.0 if x.dtype == np.uint8 else x.astype(np.float64, copy=False)
+
+
+def _image_pair(a, b) -> tuple[np.ndarray, np.ndarray]:
+    a, b = _as_batch(a), _as_batch(b)
+    if a.shape != b.shape:
+        raise ValueError(f"image batches differ in shape: {a.shape} vs {b.shape}")
+    return a, b
+
+
+def _gauss(img: np.ndarray) -> np.ndarray:
+    # BORDER_REFLECT (abc|cba) is scipy.ndimage's mode "reflect", as scikit-image uses;
+    # the 11-tap kernel is exp(-x^2 / 2 sigma^2) normalised, as scipy's with truncate 3.5.
+    return cv2.GaussianBlur(img, (SSIM_WIN, SSIM_WIN), SSIM_SIGMA, sigmaY=SSIM_SIGMA,
+                            borderType=cv2.BORDER_REFLECT)
+
+
+def _ssim_map_one(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """(H, W) channel-mean SSIM map of two float32 (H, W, C) images in [0, 1]."""
+    c1 = np.float32((SSIM_K1 * 1.0) ** 2)
+    c2 = np.float32((SSIM_K2 * 1.0) ** 2)
+    ux, uy = _gauss(x), _gauss(y)
+    uxuy = ux * uy
+    uu = ux * ux
+    uu += uy * uy  # ux^2 + uy^2
+    vxy = _gauss(x * y)
+    vxy -= uxuy
+    vv = _gauss(x * x)
+    vv += _gauss(y * y)
+    vv -= uu  # vx + vy
+    num = (2 * uxuy + c1) * (2 * vxy + c2)
+    den = (uu + c1) * (vv + c2)
+    num /= den
+    out = num[..., 0].copy()
+    for k in range(1, num.shape[-1]):  # faster than mean(axis=-1) over a short last axis
+        out += num[..., k]
+    out *= np.float32(1.0 / num.shape[-1])
+    return out
+
+
+def ssim_map(a, b) -> np.ndarray:
+    """Per-pixel SSIM, averaged over the colour channels: ``(N, H, W)`` float32.
+
+    Each channel's map is Wang et al.'s (2004) SSIM with a Gaussian window
+    (sigma 1.5, 11 x 11, weights normalised), K1 = 0.01, K2 = 0.03, data range 1
+    (images in [0, 1]), population (not sample) covariances; the window is
+    reflected at the image border (``abc|cba``). This is scikit-image's
+    ``structural_similarity(..., gaussian_weights=True, sigma=1.5,
+    use_sample_covariance=False, data_range=1.0, full=True)`` map, channel-averaged.
+    """
+    a, b = _image_pair(a, b)
+    n, h, w, c = a.shape
+    if min(h, w) < SSIM_WIN:
+        raise ValueError(f"images must be at least {SSIM_WIN} x {SSIM_WIN} for SSIM, got {h} x {w}")
+    if c > 128:
+        raise ValueError(f"at most 128 channels are supported, got {c}")
+    out = np.empty((n, h, w), dtype=np.float32)
+    for s in range(0, n, _SSIM_CHUNK):
+        xa, xb = _unit(a[s:s + _SSIM_CHUNK]), _unit(b[s:s + _SSIM_CHUNK])
+        for k in range(len(xa)):
+            out[s + k] = _ssim_map_one(xa[k], xb[k])
+    return out
+
+
+def ssim_per_image(a, b) -> np.ndarray:
+    """SSIM of each image pair, ``(N,)`` float64 (see :func:`ssim`)."""
+    m = ssim_map(a, b)
+    p = _SSIM_PAD
+    return m[:, p:-p, p:-p].mean(axis=(1, 2), dtype=np.float64)
+
+
+def ssim(a, b) -> float:
+    """Mean SSIM over a batch of image pairs (uint8 / 255 or float in [0, 1]).
+
+    Definition: per image and colour channel, the Gaussian-window SSIM map of
+    :func:`ssim_map` is averaged over the pixels at least 5 px (the window radius)
+    from the border; the image's SSIM is the mean over its channels; the result is
+    the mean over the batch. Matches ``skimage.metrics.structural_similarity(a, b,
+    channel_axis=-1, data_range=1.0, gaussian_weights=True, sigma=1.5,
+    use_sample_covariance=False)`` per image (to float32 rounding, ~1e-6).
+    """
+    return float(ssim_per_image(a, b).mean())
+
+
+def contact_mask(real, background, threshold: float = DEFAULT_PIXEL_THRESHOLD,
+                 dilate_px: int = DEFAULT_MASK_DILATE_PX) -> np.ndarray:
+    """Contact region of each real frame: ``(N, H, W)`` bool.
+
+    A pixel is in contact when the REAL image departs from the no-contact
+    background, ``max over channels |real - background| > threshold`` with both on
+    the 0..255 scale (float images are multiplied by 255 first), and the mask is
+    then dilated by an elliptical structuring element of radius ``dilate_px``
+    (``(2 r + 1) x (2 r + 1)``) so the region's rim, where the SSIM window straddles
+    the contact edge, is included. ``background`` is one ``(H, W, 3)`` frame or one
+    per real frame.
+    """
+    real = _as_batch(real)
+    bg = np.asarray(background)
+    if bg.ndim == 3:
+        bg = bg[None]
+    if bg.shape[1:] != real.shape[1:] or bg.shape[0] not in (1, real.shape[0]):
+        raise ValueError(f"background {np.asarray(background).shape} does not fit "
+                         f"real {real.shape}")
+    kernel = None
+    if dilate_px > 0:
+        kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * dilate_px + 1,) * 2)
+    thr = np.float32(threshold / 255.0)
+    bgu = _unit(_as_batch(bg))
+    out = np.empty(real.shape[:3], dtype=bool)
+    for t in range(len(real)):
+        d = np.abs(_unit(real[t]) - bgu[t if len(bgu) > 1 else 0]).max(axis=-1) > thr
+        if kernel is not None and d.any():
+            d = cv2.dilate(d.astype(np.uint8), kernel).astype(bool)
+        out[t] = d
+    return out
+
+
+def contact_region_ssim(real, imagined, background, threshold: float = DEFAULT_PIXEL_THRESHOLD,
+                        *, dilate_px: int = DEFAULT_MASK_DILATE_PX, return_count: bool = False):
+    """SSIM restricted to the contact region of the REAL frame.
+
+    Definition: for each frame, the channel-averaged per-pixel SSIM map of
+    :func:`ssim_map` (reflected at the border, so contact at the edge counts) is
+    averaged over the pixels of :func:`contact_mask` (real vs background: max
+    channel difference > ``threshold`` on 0..255, default 5, dilated by an ellipse
+    of radius ``dilate_px``, default 3 px). Frames whose mask is empty are skipped;
+    the result is the mean over the remaining frames (each frame weighs the same),
+    NaN if there is none.
+
+    Returns:
+        the mean (float), or ``(mean, n_frames_used)`` with ``return_count=True``.
+    """
+    real, imagined = _image_pair(real, imagined)
+    mask = contact_mask(real, background, threshold, dilate_px)
+    used = np.flatnonzero(mask.any(axis=(1, 2)))
+    if len(used) == 0:
+        return (float("nan"), 0) if return_count else float("nan")
+    vals = []
+    for s in range(0, len(used), _SSIM_CHUNK):
+        idx = used[s:s + _SSIM_CHUNK]
+        m = ssim_map(real[idx], imagined[idx])
+        vals.extend(float(m[k][mask[i]].mean(dtype=np.float64)) for k, i in enumerate(idx))
+    value = float(np.mean(vals))
+    return (value, len(used)) if return_count else value
+
+
+def psnr_per_image(a, b) -> np.ndarray:
+    """PSNR (dB) of each image pair, ``(N,)`` (see :func:`psnr`)."""
+    a, b = _image_pair(a, b)
+    out = np.empty(len(a))
+    for t in range(len(a)):
+        mse = float(np.mean((_unit64(a[t]) - _unit64(b[t])) ** 2))
+        out[t] = PSNR_CAP_DB if mse <= 0.0 else min(PSNR_CAP_DB, -10.0 * math.log10(mse))
+    return out
+
+
+def psnr(a, b) -> float:
+    """Mean PSNR in dB over a batch of image pairs on [0, 1] (uint8 / 255).
+
+    Definition: per image, ``PSNR = 10 log10(1 / MSE)`` with MSE the mean squared
+    difference over all pixels and channels; each value is capped at 100 dB
+    (identical images give exactly 100 dB, never infinity); the result is the mean
+    of the per-image values over the batch (not the PSNR of the pooled MSE).
+    """
+    return float(psnr_per_image(a, b).mean())
+
+
+# =================================================================================
+# LPIPS (AlexNet, local weights only)
+# =================================================================================
+ALEXNET_FILE = "alexnet-owt-7be5be79.pth"
+LPIPS_LIN_FILE = "lpips_alex_lin.pth"
+_LPIPS_CHANNELS = (64, 192, 384, 256, 256)
+# LPIPS re-normalises its [-1, 1] input with the ImageNet statistics mapped to that
+# range: shift = 2 * mean - 1, scale = 2 * std.
+_IMAGENET_MEAN = (0.485, 0.456, 0.406)
+_IMAGENET_STD = (0.229, 0.224, 0.225)
+_LPIPS_CACHE: dict = {}
+
+
+def _torch_hub_dir() -> Path:
+    # torch.hub.get_dir()'s rule, without importing torch.
+    if os.environ.get("TORCH_HOME"):
+        return Path(os.environ["TORCH_HOME"]).expanduser() / "hub"
+    xdg = os.environ.get("XDG_CACHE_HOME")
+    base = Path(xdg).expanduser() if xdg else Path("~/.cache").expanduser()
+    return base / "torch" / "hub"
+
+
+def lpips_weight_candidates() -> tuple[list[Path], list[Path]]:
+    """Where the LPIPS weights are looked for, in order (the first file found wins).
+
+    AlexNet (torchvision format): ``$TACIMAG_ALEXNET_WEIGHTS`` if set, then the torch
+    hub cache ``<hub>/checkpoints/alexnet-owt-7be5be79.pth`` with ``<hub>`` =
+    ``$TORCH_HOME/hub``, else ``$XDG_CACHE_HOME/torch/hub``, else
+    ``~/.cache/torch/hub``. LPIPS linear layers: ``$TACIMAG_LPIPS_WEIGHTS`` if set,
+    then ``~/.cache/tacimag/lpips_alex_lin.pth``.
+    """
+    alex = []
+    if os.environ.get("TACIMAG_ALEXNET_WEIGHTS"):
+        alex.append(Path(os.environ["TACIMAG_ALEXNET_WEIGHTS"]).expanduser())
+    alex.append(_torch_hub_dir() / "checkpoints" / ALEXNET_FILE)
+    lin = []
+    if os.environ.get("TACIMAG_LPIPS_WEIGHTS"):
+        lin.append(Path(os.environ["TACIMAG_LPIPS_WEIGHTS"]).expanduser())
+    lin.append(Path("~/.cache/tacimag").expanduser() / LPIPS_LIN_FILE)
+    return alex, lin
+
+
+def _resolve_lpips_files(alexnet_weights=None, lin_weights=None):
+    """(alexnet path or None, lin path or None, reason) after looking locally only."""
+    alex_c, lin_c = lpips_weight_candidates()
+    if alexnet_weights is not None:
+        alex_c = [Path(alexnet_weights)]
+    if lin_weights is not None:
+        lin_c = [Path(lin_weights)]
+    alex = next((p for p in alex_c if p.is_file()), None)
+    lin = next((p for p in lin_c if p.is_file()), None)
+    missing = []
+    if importlib.util.find_spec("torch") is None:
+        missing.append("torch is not installed")
+    if alex is None:
+        missing.append("AlexNet ImageNet weights not found (looked for "
+                       + ", ".join(str(p) for p in alex_c) + ")")
+    if lin is None:
+        missing.append("LPIPS linear-layer weights not found (looked for "
+                       + ", ".join(str(p) for p in lin_c) + ")")
+    if missing:
+        return alex, lin, "; ".join(missing) + "; nothing is downloaded at run time"
+    return alex, lin, f"AlexNet weights {alex}, LPIPS linear weights {lin}"
+
+
+def lpips_available(alexnet_weights=None, lin_weights=None) -> tuple[bool, str]:
+    """Whether LPIPS can be computed here, and why (or which files it would use).
+
+    Looks only at local files (see :func:`lpips_weight_candidates`; explicit paths
+    override the search); never downloads. The files' content is checked when
+    :func:`lpips` loads them.
+    """
+    alex, lin, reason = _resolve_lpips_files(alexnet_weights, lin_weights)
+    ok = alex is not None and lin is not None and importlib.util.find_spec("torch") is not None
+    return ok, reason
+
+
+def _build_alexnet():
+    import torch.nn as nn
+
+    class AlexNetFeatures(nn.Module):
+        """torchvision AlexNet's convolutional trunk (same ``features.<i>`` names, the
+        final max-pool dropped); returns the ReLU outputs after conv1..conv5."""
+
+        taps = (1, 4, 7, 9, 11)
+
+        def __init__(self):
+            super().__init__()
+            self.features = nn.Sequential(
+                nn.Conv2d(3, 64, kernel_size=11, stride=4, padding=2), nn.ReLU(),
+                nn.MaxPool2d(kernel_size=3, stride=2),
+                nn.Conv2d(64, 192, kernel_size=5, padding=2), nn.ReLU(),
+                nn.MaxPool2d(kernel_size=3, stride=2),
+                nn.Conv2d(192, 384, kernel_size=3, padding=1), nn.ReLU(),
+                nn.Conv2d(384, 256, kernel_size=3, padding=1), nn.ReLU(),
+                nn.Conv2d(256, 256, kernel_size=3, padding=1), nn.ReLU(),
+            )
+
+        def forward(self, x):
+            outs = []
+            for i, layer in enumerate(self.features):
+                x = layer(x)
+                if i in self.taps:
+                    outs.append(x)
+            return outs
+
+    return AlexNetFeatures()
+
+
+def _load_state(path: Path) -> dict:
+    import torch
+
+    state = torch.load(path, map_location="cpu", weights_only=True)
+    if isinstance(state, dict) and isinstance(state.get("state_dict"), dict):
+        state = state["state_dict"]
+    if not isinstance(state, dict):
+        raise RuntimeError(f"{path}: expected a torch state dict, got {type(state).__name__}")
+    return state
+
+
+def _lin_weights(state: dict, path: Path) -> list:
+    """Five (C,) non-negative channel weights from ``lin<k>.weight`` or the lpips
+    package's ``lin<k>.model.1.weight`` (shape (1, C, 1, 1) or (C,))."""
+    out = []
+    for k, ch in enumerate(_LPIPS_CHANNELS):
+        keys = [f"lin{k}.weight", f"lin{k}.model.1.weight"]
+        key = next((key for key in keys if key in state), None)
+        if key is None:
+            raise RuntimeError(f"{path}: no linear weights for layer {k} (expected one of {keys})")
+        w = state[key].detach().float().reshape(-1)
+        if w.numel() != ch:
+            raise RuntimeError(f"{path}: {key} has {w.numel()} weights, expected {ch}")
+        out.append(w)
+    return out
+
+
+def _lpips_net(alex: Path, lin: Path):
+    key = (str(alex), alex.stat().st_mtime_ns, str(lin), lin.stat().st_mtime_ns)
+    if key not in _LPIPS_CACHE:
+        net = _build_alexnet()
+        state = {k: v for k, v in _load_state(alex).items() if k.startswith("features.")}
+        try:
+            net.load_state_dict(state, strict=True)
+        except RuntimeError as e:
+            raise RuntimeError(f"{alex}: not a torchvision AlexNet state dict ({e})") from e
+        net.eval().requires_grad_(False)
+        _LPIPS_CACHE.clear()
+        _LPIPS_CACHE[key] = (net, _lin_weights(_load_state(lin), lin))
+    return _LPIPS_CACHE[key]
+
+
+def lpips_per_image(a, b, *, alexnet_weights=None, lin_weights=None,
+                    batch_size: int = 16) -> np.ndarray:
+    """LPIPS of each image pair, ``(N,)`` (see :func:`lpips`)."""
+    alex, lin, reason = _resolve_lpips_files(alexnet_weights, lin_weights)
+    if alex is None or lin is None or importlib.util.find_spec("torch") is None:
+        raise RuntimeError(f"LPIPS unavailable: {reason}")
+    import torch
+
+    a, b = _image_pair(a, b)
+    if a.shape[-1] != 3:
+        raise ValueError(f"LPIPS needs RGB images, got {a.shape[-1]} channels")
+    net, lin_w = _lpips_net(alex, lin)
+    shift = torch.tensor([2 * m - 1 for m in _IMAGENET_MEAN]).view(1, 3, 1, 1)
+    scale = torch.tensor([2 * s for s in _IMAGENET_STD]).view(1, 3, 1, 1)
+
+    def prep(x):
+        t = torch.from_numpy(np.ascontiguousarray(_unit(x))).permute(0, 3, 1, 2)
+        return ((t * 2 - 1) - shift) / scale
+
+    out = []
+    with torch.inference_mode():
+        for s in range(0, len(a), batch_size):
+            fa = net(prep(a[s:s + batch_size]))
+            fb = net(prep(b[s:s + batch_size]))
+            total = 0.0
+            for xa, xb, w in zip(fa, fb, lin_w, strict=True):
+                na = xa / (xa.pow(2).sum(dim=1, keepdim=True).sqrt() + 1e-10)
+                nb = xb / (xb.pow(2).sum(dim=1, keepdim=True).sqrt() + 1e-10)
+                d = (na - nb).pow(2) * w.view(1, -1, 1, 1)
+                total = total + d.sum(dim=1).mean(dim=(1, 2))
+            out.append(total.double().numpy())
+    return np.concatenate(out)
+
+
+def lpips(a, b, *, alexnet_weights=None, lin_weights=None, batch_size: int = 16) -> float:
+    """Mean LPIPS (AlexNet, linear-calibrated) over a batch of image pairs.
+
+    Definition: images in [0, 1] are mapped to [-1, 1] and re-normalised with the
+    ImageNet statistics in that range (``(x - (2 mean - 1)) / (2 std)``); the ReLU
+    outputs after AlexNet's conv1..conv5 are unit-normalised along the channel axis
+    (``f / (||f||_2 + 1e-10)``); per layer, the squared difference of the two images'
+    normalised features is weighted per channel by the LPIPS linear (1 x 1, no bias)
+    weights and summed over channels, then averaged over the spatial positions; the
+    five layer values are summed. The result is the mean over the batch. No
+    resizing is done. Weights are read only from local files
+    (:func:`lpips_weight_candidates`) with ``torch.load(..., weights_only=True)``.
+
+    Raises:
+        RuntimeError: the weights (or torch) are not available, with the reason.
+    """
+    return float(lpips_per_image(a, b, alexnet_weights=alexnet_weights,
+                                 lin_weights=lin_weights, batch_size=batch_size).mean())
+
+
+# =================================================================================
+# Baselines and the report
+# =================================================================================
+_MODALITIES = {"tacff": "tacff", "ff": "tacff", "tacrgb": "tacrgb", "rgb": "tacrgb"}
+
+
+def _modality(modality: str) -> str:
+    key = str(modality).lower().replace("_", "").replace("-", "")
+    if key not in _MODALITIES:
+        raise ValueError(f"modality must be 'tacff' or 'tacrgb', got {modality!r}")
+    return _MODALITIES[key]
+
+
+def _frame_mean(frames: np.ndarray) -> np.ndarray:
+    frames = np.asarray(frames)
+    mean = frames.mean(axis=0, dtype=np.float64)
+    if frames.dtype == np.uint8:
+        return np.clip(np.rint(mean), 0, 255).astype(np.uint8)
+    return mean.astype(frames.dtype if np.issubdtype(frames.dtype, np.floating) else np.float32)
+
+
+def _tile(frame: np.ndarray, n: int) -> np.ndarray:
+    frame = np.asarray(frame)
+    return np.broadcast_to(frame, (int(n),) + frame.shape)
+
+
+def baseline_predictions(train_tactile, n: int, background=None,
+                         modality: str = "tacff") -> dict[str, np.ndarray]:
+    """Trivial predictions that set the floor a model must beat.
+
+    * TacFF: ``"baseline_zero"`` (all-zero force field) and ``"baseline_train_mean"``
+      (the per-cell, per-channel mean over the training frames).
+    * TacRGB: ``"baseline_background"`` (the no-contact background frame, required)
+      and ``"baseline_train_mean"`` (per-pixel mean over the training frames, rounded
+      back to uint8 for uint8 data).
+
+    Args:
+        train_tactile: training frames ``(M, ...)`` of the modality.
+        n: number of frames in the evaluated set.
+        background: ``(H, W, 3)`` no-contact frame (TacRGB only).
+
+    Returns:
+        name -> ``(n, ...)`` array shaped like the evaluated set (read-only
+        broadcast views of one frame: copy before writing).
+    """
+    mod = _modality(modality)
+    train = np.asarray(train_tactile)
+    if train.ndim < 2 or len(train) == 0:
+        raise ValueError(f"train_tactile must be a non-empty (M, ...) array, got {train.shape}")
+    mean = _frame_mean(train)
+    if mod == "tacff":
+        return {"baseline_zero": _tile(np.zeros_like(mean), n),
+                "baseline_train_mean": _tile(mean, n)}
+    if background is None:
+        raise ValueError("the TacRGB 'background image' baseline needs the background frame")
+    bg = np.asarray(background)
+    if bg.shape != mean.shape:
+        raise ValueError(f"background {bg.shape} does not match the frames {mean.shape}")
+    return {"baseline_background": _tile(bg, n), "baseline_train_mean": _tile(mean, n)}
+
+
+def _json_value(v):
+    if isinstance(v, dict):
+        return {k: _json_value(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_json_value(x) for x in v]
+    if isinstance(v, (bool, np.bool_)):
+        return bool(v)
+    if isinstance(v, (int, np.integer)):
+        return int(v)
+    if isinstance(v, (float, np.floating)):
+        v = float(v)
+        return None if not math.isfinite(v) else v
+    return v
+
+
+def _tacff_row(real, pred, cos_threshold, contact_n) -> dict:
+    cos = force_direction_cosine(real, pred, threshold=cos_threshold)
+    err = force_field_errors(real, pred, contact_n)
+    return {"force_cosine": cos["cosine"], "force_cosine_n_cells": cos["n_cells"],
+            "force_cosine_n_frames": cos["n_frames"], "mae_n": err["mae_n"],
+            "total_normal_mae_n": err["total_normal_mae_n"],
+            "contact_accuracy": err["contact_accuracy"]}
+
+
+def _tacrgb_row(real, pred, background, pixel_threshold, dilate_px, use_lpips) -> dict:
+    c_ssim, c_n = contact_region_ssim(real, pred, background, pixel_threshold,
+                                      dilate_px=dilate_px, return_count=True)
+    return {"ssim": ssim(real, pred), "contact_ssim": c_ssim, "contact_ssim_n_frames": c_n,
+            "psnr_db": psnr(real, pred), "lpips": lpips(real, pred) if use_lpips else None}
+
+
+def fidelity_report(modality: str, real, imagined, background=None, train_mean=None, *,
+                    force_threshold: float | None = None,
+                    contact_threshold_n: float = DEFAULT_CONTACT_NORMAL_N,
+                    pixel_threshold: float = DEFAULT_PIXEL_THRESHOLD,
+                    dilate_px: int = DEFAULT_MASK_DILATE_PX,
+                    compute_lpips: bool = True) -> dict:
+    """Score the model and the trivial baselines on one evaluated set.
+
+    Args:
+        modality: ``"tacff"`` or ``"tacrgb"``.
+        real, imagined: the evaluated set and the model's imagination of it.
+        background: no-contact frame ``(H, W, 3)``; required for TacRGB (contact
+            region and the background baseline), ignored for TacFF.
+        train_mean: the training-mean frame (one frame, or an array shaped like
+            ``real``); when None the ``"baseline_train_mean"`` row is left out.
+        force_threshold: absolute cell threshold (N) for the cosine, None for the
+            relative rule (5 % of the max real cell magnitude); the threshold is
+            derived from ``real`` so it is the same for every row.
+        compute_lpips: set False to skip LPIPS even when its weights exist.
+
+    Returns:
+        JSON-ready dict (NaN becomes None): ``{"modality", "n_frames", "settings",
+        "model": {...}, "baseline_zero" (TacFF) or "baseline_background" (TacRGB):
+        {...}, "baseline_train_mean": {...}, "lpips": {"computed": bool, "reason":
+        str}}``.
+    """
+    mod = _modality(modality)
+    real = np.asarray(real)
+    imagined = np.asarray(imagined)
+    if real.shape != imagined.shape:
+        raise ValueError(f"real {real.shape} and imagined {imagined.shape} differ in shape")
+    n = len(real)
+    preds = {"model": imagined}
+    if mod == "tacff":
+        preds["baseline_zero"] = _tile(np.zeros(real.shape[1:], dtype=real.dtype), n)
+    else:
+        if background is None:
+            raise ValueError("TacRGB metrics need the no-contact background frame")
+        background = np.asarray(background)
+        if background.shape != real.shape[1:]:
+            raise ValueError(f"background {background.shape} does not match "
+                             f"frames {real.shape[1:]}")
+        preds["baseline_background"] = _tile(background, n)
+    if train_mean is not None:
+        tm = np.asarray(train_mean)
+        preds["baseline_train_mean"] = tm if tm.shape == real.shape else _tile(tm, n)
+
+    report: dict = {"modality": mod, "n_frames": n}
+    if mod == "tacff":
+        cos_thr = force_direction_cosine(real, real, threshold=force_threshold)["threshold_n"]
+        report["settings"] = {"force_cosine_threshold_n": cos_thr,
+                              "force_cosine_threshold_rule": (
+                                  f"{DEFAULT_RELATIVE_FORCE_THRESHOLD:g} x max real cell "
+                                  "magnitude" if force_threshold is None else "absolute"),
+                              "contact_threshold_n": float(contact_threshold_n)}
+        for name, pred in preds.items():
+            report[name] = _tacff_row(real, pred, cos_thr, contact_threshold_n)
+        report["lpips"] = {"computed": False, "reason": "not applicable to TacFF force fields"}
+    else:
+        ok, reason = lpips_available()
+        use = ok and compute_lpips
+        if ok and not compute_lpips:
+            reason = "skipped (compute_lpips=False)"
+        report["settings"] = {"contact_pixel_threshold": float(pixel_threshold),
+                              "contact_dilate_px": int(dilate_px), "psnr_cap_db": PSNR_CAP_DB}
+        for name, pred in preds.items():
+            report[name] = _tacrgb_row(real, pred, background, pixel_threshold, dilate_px, use)
+        report["lpips"] = {"computed": bool(use), "reason": reason}
+    return _json_value(report)
+
+
+_ROW_LABELS = {"model": "model", "baseline_zero": "baseline: zero force",
+               "baseline_background": "baseline: background image",
+               "baseline_train_mean": "baseline: training mean"}
+
+
+def _fmt(v, digits: int) -> str:
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return "n/a"
+    return f"{v:.{digits}f}"
+
+
+def format_markdown_table(report: dict) -> str:
+    """Markdown table of a :func:`fidelity_report`: one row per model / baseline.
+
+    TacRGB has an LPIPS column; when LPIPS was not computed every cell of it reads
+    "not computed" with a footnote giving the reason (never a number).
+    """
+    mod = report["modality"]
+    rows = [k for k in ("model", "baseline_zero", "baseline_background", "baseline_train_mean")
+            if k in report]
+    footnotes = []
+    if mod == "tacff":
+        s = report["settings"]
+        head = ["", "force cosine", "MAE (N)", "total normal MAE (N)", "contact accuracy"]
+        body = [[_ROW_LABELS[k], _fmt(report[k]["force_cosine"], 3), _fmt(report[k]["mae_n"], 4),
+                 _fmt(report[k]["total_normal_mae_n"], 4),
+                 _fmt(report[k]["contact_accuracy"], 3)] for k in rows]
+        r0 = report[rows[0]]
+        footnotes.append(
+            f"Force cosine over {r0['force_cosine_n_cells']} cells in "
+            f"{r0['force_cosine_n_frames']} contact frames (cell threshold "
+            f"{_fmt(s['force_cosine_threshold_n'], 4)} N); contact = total normal force > "
+            f"{s['contact_threshold_n']:g} N; {report['n_frames']} frames.")
+    else:
+        lp = report.get("lpips", {})
+        lp_cell = "not computed[^lpips]"
+        head = ["", "SSIM", "contact SSIM", "contact frames", "PSNR (dB)", "LPIPS"]
+        body = []
+        for k in rows:
+            r = report[k]
+            lcell = _fmt(r.get("lpips"), 4) if lp.get("computed") else lp_cell
+            body.append([_ROW_LABELS[k], _fmt(r["ssim"], 4), _fmt(r["contact_ssim"], 4),
+                         str(r["contact_ssim_n_frames"]), _fmt(r["psnr_db"], 2), lcell])
+        if not lp.get("computed"):
+            reason = str(lp.get("reason", "unknown")).replace("|", "\\|").replace("\n", " ")
+            footnotes.append(f"[^lpips]: LPIPS not computed: {reason}")
+    lines = ["| " + " | ".join(head) + " |", "|" + "|".join(["---"] * len(head)) + "|"]
+    lines += ["| " + " | ".join(row) + " |" for row in body]
+    if footnotes:
+        lines.append("")
+        lines += footnotes
+    return "\n".join(lines) + "\n"

@@ -1,0 +1,236 @@
+"""G_phi: the tactile imagination model (stage 1 of TacImag).
+
+A conditional DDPM that generates the tactile observation a GelSight-style
+sensor would produce, from one camera image and the proprioception of the same
+time step (the paper's setting, one observation step)::
+
+    camera image (H x W x 3, uint8) --crop--> image encoder ----------\\
+                                                                        +--> cond (B, D)
+    proprio (ee_pos ++ ee_quat (++ gripper)) --min-max--> MLP --------/
+                                                                        |
+    x_K ~ N(0, I) --> [ U-Net(x_k, k, cond) -> DDIM step ] x 10 --> x_0 --> un-normalise
+                                                                        |
+                      TacFF: (B, 10, 14, 3) float32 newtons  <----------+
+                      TacRGB: (B, H, W, 3) uint8 (sensor resolution)
+
+Targets are diffused in a normalised form: TacFF divided per channel by a
+robust maximum of the training data (so values lie in [-1, 1]); TacRGB as its
+deviation from the sensor's background frame, in [-1, 1] units of a robust
+maximum deviation, at ``tacrgb_size`` (internal) resolution. Schedulers are
+diffusers' ``DDPMScheduler`` (100 steps, squaredcos_cap_v2) for training and
+``DDIMScheduler`` for sampling.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from diffusers import DDIMScheduler, DDPMScheduler
+from torch import nn
+
+from tacimag.imagination.config import DATASET_KEY, ImaginationConfig
+from tacimag.models.encoders import crop_images, make_image_encoder, uint8_to_unit
+from tacimag.models.unet2d import ConditionalUNet2D
+
+
+@dataclass(frozen=True)
+class ImaginationSpec:
+    """What the model was fitted to: keys, shapes and normalisation statistics."""
+
+    task: str
+    modality: str
+    camera_key: str
+    camera_shape: tuple[int, int]  # H, W of the camera images
+    state_keys: tuple[str, ...]
+    state_min: tuple[float, ...]
+    state_max: tuple[float, ...]
+    tactile_shape: tuple[int, int, int]  # the dataset's per-step tactile shape
+    tactile_scale: tuple[float, ...]  # TacFF: per channel (N); TacRGB: one value (0..255 units)
+
+    @property
+    def state_dim(self) -> int:
+        return len(self.state_min)
+
+    @property
+    def target_key(self) -> str:
+        return DATASET_KEY[self.modality]
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict) -> ImaginationSpec:
+        values = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}
+        return cls(**values)
+
+
+def fit_spec(task: str, modality: str, camera_key: str, state_keys: tuple[str, ...],
+             frames: dict[str, np.ndarray], state: np.ndarray, background: np.ndarray | None
+             ) -> ImaginationSpec:
+    """Normalisation statistics from the training frames."""
+    target = frames[DATASET_KEY[modality]]
+    if modality == "tacff":
+        scale = np.percentile(np.abs(target).reshape(-1, target.shape[-1]), 99.9, axis=0)
+    else:
+        deviation = np.abs(target.astype(np.float32) - background.astype(np.float32))
+        scale = np.array([np.percentile(deviation, 99.9)])
+    scale = np.maximum(scale, 1e-6 if modality == "tacff" else 1.0)
+    return ImaginationSpec(
+        task=task, modality=modality, camera_key=camera_key,
+        camera_shape=tuple(int(v) for v in frames[camera_key].shape[1:3]),
+        state_keys=tuple(state_keys),
+        state_min=tuple(float(v) for v in state.min(axis=0)),
+        state_max=tuple(float(v) for v in state.max(axis=0)),
+        tactile_shape=tuple(int(v) for v in target.shape[1:]),
+        tactile_scale=tuple(float(v) for v in scale),
+    )
+
+
+def make_schedulers(config: ImaginationConfig) -> tuple[DDPMScheduler, DDIMScheduler]:
+    ddpm = DDPMScheduler(
+        num_train_timesteps=config.num_train_timesteps, beta_schedule="squaredcos_cap_v2",
+        clip_sample=True, prediction_type=config.prediction_type,
+    )
+    ddim = DDIMScheduler.from_config(ddpm.config, set_alpha_to_one=True, steps_offset=0)
+    return ddpm, ddim
+
+
+class TactileImagination(nn.Module):
+    """G_phi(camera image, proprio) -> tactile observation. See the module docstring."""
+
+    def __init__(self, config: ImaginationConfig, spec: ImaginationSpec,
+                 background: np.ndarray | None = None):
+        super().__init__()
+        config.validate()
+        self.config, self.spec = config, spec
+        self.encoder = make_image_encoder(config.encoder)
+        self.state_mlp = nn.Sequential(
+            nn.Linear(spec.state_dim, config.state_embed_dim), nn.Mish(),
+            nn.Linear(config.state_embed_dim, config.state_embed_dim),
+        )
+        cond_dim = self.encoder.out_dim + config.state_embed_dim
+        h, w = spec.camera_shape
+        self.crop = (max(8, int(round(h * config.crop))), max(8, int(round(w * config.crop))))
+        if spec.modality == "tacff":
+            rows, cols, channels = spec.tactile_shape
+            self.target_chw = (channels, rows, cols)
+            self.denoiser = ConditionalUNet2D(channels, rows, cols, cond_dim, config.block_channels)
+        else:
+            ih, iw = config.tacrgb_size
+            self.target_chw = (3, ih, iw)
+            self.denoiser = ConditionalUNet2D(
+                3, ih, iw, cond_dim, config.block_channels, unshuffle=config.tacrgb_unshuffle
+            )
+        self.register_buffer("state_min", torch.tensor(spec.state_min, dtype=torch.float32))
+        self.register_buffer("state_max", torch.tensor(spec.state_max, dtype=torch.float32))
+        self.register_buffer("tactile_scale", torch.tensor(spec.tactile_scale, dtype=torch.float32))
+        bg = torch.zeros(self.target_chw)
+        if spec.modality == "tacrgb":
+            if background is None:
+                raise ValueError("a TacRGB model needs the sensor's background frame")
+            bg = self._resize(torch.from_numpy(np.asarray(background)).permute(2, 0, 1)[None].float(),
+                              self.target_chw[1:])[0]
+        self.register_buffer("background", bg)  # TacRGB: (3, h, w) in 0..255 units
+        self.noise_scheduler, self.sampler = make_schedulers(config)
+
+    # ------------------------------------------------------------ normalisation
+    @staticmethod
+    def _resize(images: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+        if tuple(images.shape[-2:]) == tuple(size):
+            return images
+        return F.interpolate(images, size=tuple(size), mode="bilinear", align_corners=False,
+                             antialias=True)
+
+    def normalize_state(self, state: torch.Tensor) -> torch.Tensor:
+        span = (self.state_max - self.state_min).clamp_min(1e-6)
+        return (2.0 * (state - self.state_min) / span - 1.0).clamp(-1.5, 1.5)
+
+    def normalize_target(self, tactile: torch.Tensor) -> torch.Tensor:
+        """Dataset tactile (B, *tactile_shape) -> diffused target (B, C, h, w)."""
+        x = tactile.float().permute(0, 3, 1, 2)
+        if self.spec.modality == "tacff":
+            return x / self.tactile_scale[None, :, None, None]
+        x = self._resize(x, self.target_chw[1:])
+        return ((x - self.background) / self.tactile_scale).clamp(-1.0, 1.0)
+
+    def unnormalize_target(self, x: torch.Tensor) -> torch.Tensor:
+        """Diffused target (B, C, h, w) -> dataset layout (B, *tactile_shape), float."""
+        if self.spec.modality == "tacff":
+            return (x * self.tactile_scale[None, :, None, None]).permute(0, 2, 3, 1)
+        image = x * self.tactile_scale + self.background
+        image = self._resize(image, self.spec.tactile_shape[:2])
+        return image.clamp(0.0, 255.0).permute(0, 2, 3, 1)
+
+    # ------------------------------------------------------------ conditioning
+    def condition(self, obs: dict[str, torch.Tensor], train: bool = False,
+                  generator: torch.Generator | None = None) -> torch.Tensor:
+        """obs: camera (B, H, W, 3) uint8 and the state keys -> cond (B, D)."""
+        images = uint8_to_unit(obs[self.spec.camera_key].to(self.state_min.device))
+        images = crop_images(images, self.crop, train=train, generator=generator)
+        state = torch.cat([obs[k].reshape(len(images), -1).float() for k in self.spec.state_keys],
+                          dim=-1).to(images.device)
+        return torch.cat([self.encoder(images), self.state_mlp(self.normalize_state(state))], -1)
+
+    # ------------------------------------------------------------ training
+    def compute_loss(self, batch: dict[str, torch.Tensor], generator: torch.Generator | None = None
+                     ) -> torch.Tensor:
+        """Denoising loss on a batch holding the camera, state keys and the tactile target."""
+        cond = self.condition(batch, train=True, generator=generator)
+        x0 = self.normalize_target(batch[self.spec.target_key].to(cond.device))
+        noise = torch.randn(x0.shape, generator=generator).to(x0.device)
+        steps = torch.randint(0, self.config.num_train_timesteps, (len(x0),),
+                              generator=generator).to(x0.device)
+        noisy = self.noise_scheduler.add_noise(x0, noise, steps)
+        prediction = self.denoiser(noisy, steps, cond)
+        target = noise if self.config.prediction_type == "epsilon" else x0
+        return F.mse_loss(prediction.float(), target)
+
+    # ------------------------------------------------------------ sampling
+    @torch.no_grad()
+    def sample(self, cond: torch.Tensor, num_steps: int | None = None,
+               generator: torch.Generator | None = None, return_sequence: bool = False):
+        """DDIM from noise to a normalised target (B, C, h, w); optionally every step's x_0 estimate."""
+        steps = num_steps or self.config.num_inference_steps
+        self.sampler.set_timesteps(steps)
+        x = torch.randn((len(cond), *self.target_chw), generator=generator).to(cond.device)
+        sequence = [(self.config.num_train_timesteps, x.clone())]
+        for t in self.sampler.timesteps:
+            out = self.denoiser(x, t, cond)
+            result = self.sampler.step(out, t, x)
+            x = result.prev_sample
+            if return_sequence:
+                sequence.append((int(t), result.pred_original_sample.clamp(-1, 1)))
+        return (x, sequence) if return_sequence else x
+
+    @torch.no_grad()
+    def imagine(self, obs_batch: dict, num_steps: int | None = None,
+                generator: torch.Generator | None = None) -> np.ndarray:
+        """Imagined tactile observations with the dataset's shape, dtype and units.
+
+        Args:
+            obs_batch: the camera key (B, H, W, 3) uint8 and the state keys
+                (B, d), numpy or torch.
+            num_steps: DDIM steps (default ``config.num_inference_steps``, 10).
+            generator: a ``torch.Generator`` for the initial noise (DDIM with
+                eta = 0 is otherwise deterministic).
+        Returns:
+            TacFF (B, 10, 14, 3) float32 newtons, or TacRGB (B, H, W, 3) uint8.
+        """
+        obs = {k: torch.as_tensor(np.asarray(obs_batch[k])) for k in self.required_keys}
+        was_training = self.training
+        self.eval()
+        try:
+            x = self.sample(self.condition(obs), num_steps, generator)
+            out = self.unnormalize_target(x).cpu().numpy()
+        finally:
+            self.train(was_training)
+        if self.spec.modality == "tacrgb":
+            return np.round(out).astype(np.uint8)
+        return out.astype(np.float32)
+
+    @property
+    def required_keys(self) -> tuple[str, ...]:
+        return (self.spec.camera_key, *self.spec.state_keys)

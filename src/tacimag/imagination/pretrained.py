@@ -1,0 +1,77 @@
+"""Saving and loading a trained imagination model: ``config.json`` + ``model.safetensors``.
+
+The folder a training run writes (``--out``) is the model: ``config.json``
+holds the configuration, the dataset spec (keys, shapes, normalisation) and
+where the data came from; ``model.safetensors`` holds the EMA weights used for
+inference. Nothing is unpickled.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+
+from tacimag.imagination.config import ImaginationConfig
+from tacimag.imagination.model import ImaginationSpec, TactileImagination
+from tacimag.models.checkpoint import (
+    CheckpointError,
+    load_module_state,
+    read_json,
+    read_tensors,
+    write_json,
+    write_tensors,
+)
+
+KIND = "tacimag.imagination"
+FORMAT_VERSION = 1
+
+
+def save_pretrained(model: TactileImagination, folder: str | Path, extra: dict) -> None:
+    folder = Path(folder)
+    write_tensors(dict(model.state_dict()), folder / "model.safetensors")
+    write_json({"kind": KIND, "format_version": FORMAT_VERSION,
+                "config": model.config.to_dict(), "spec": model.spec.to_dict(), **extra},
+               folder / "config.json")
+
+
+def read_model_config(folder: str | Path) -> dict:
+    folder = Path(folder)
+    if not folder.exists():
+        raise CheckpointError(f"{folder}: no such imagination model folder")
+    meta = read_json(folder / "config.json")
+    if meta.get("kind") != KIND:
+        raise CheckpointError(f"{folder}: not a tacimag imagination model (kind={meta.get('kind')!r})")
+    if meta.get("format_version") != FORMAT_VERSION:
+        raise CheckpointError(f"{folder}: unsupported format version {meta.get('format_version')}")
+    return meta
+
+
+def load_pretrained(folder: str | Path, modality: str | None = None,
+                    device: str | torch.device = "cpu") -> TactileImagination:
+    """Load an imagination model for inference (eval mode, frozen).
+
+    Raises CheckpointError for a missing, foreign, truncated or mismatched
+    checkpoint, or one of another ``modality`` than asked for.
+    """
+    folder = Path(folder)
+    meta = read_model_config(folder)
+    try:
+        config = ImaginationConfig.from_dict(meta["config"])
+        spec = ImaginationSpec.from_dict(meta["spec"])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise CheckpointError(f"{folder}/config.json: malformed ({exc})") from None
+    if modality is not None and spec.modality != modality:
+        raise CheckpointError(
+            f"{folder}: an imagination model for {spec.modality}, but {modality} was asked for"
+        )
+    tensors = read_tensors(folder / "model.safetensors")
+    background = None
+    if spec.modality == "tacrgb":
+        if "background" not in tensors:
+            raise CheckpointError(f"{folder}/model.safetensors: no background frame")
+        # the stored buffer is already at the internal resolution
+        background = tensors["background"].permute(1, 2, 0).numpy()
+    model = TactileImagination(config, spec, background=background)
+    load_module_state(model, tensors, "", str(folder / "model.safetensors"))
+    return model.to(device).eval().requires_grad_(False)

@@ -1,0 +1,123 @@
+"""Image encoders shared by stage 1 and stage 2, and their crop augmentation.
+
+Both map a batch of images ``(B, 3, H, W)`` in [-1, 1] to features ``(B, D)``.
+No pretrained weights: everything is randomly initialised (the paper's choice),
+and nothing is downloaded.
+
+* :class:`ResNet18GN` — ResNet-18 with every BatchNorm replaced by GroupNorm
+  (groups = channels // 16, as Diffusion Policy does), global average pool,
+  D = 512.
+* :class:`SmallConvEncoder` — four stride-2 conv + GroupNorm + ReLU layers and a
+  global average pool: ~0.1M parameters, for CPU presets.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+
+def _gn(channels: int) -> nn.GroupNorm:
+    return nn.GroupNorm(max(1, channels // 16), channels)
+
+
+class _BasicBlock(nn.Module):
+    def __init__(self, c_in: int, c_out: int, stride: int):
+        super().__init__()
+        self.conv1 = nn.Conv2d(c_in, c_out, 3, stride, 1, bias=False)
+        self.norm1 = _gn(c_out)
+        self.conv2 = nn.Conv2d(c_out, c_out, 3, 1, 1, bias=False)
+        self.norm2 = _gn(c_out)
+        self.downsample = None
+        if stride != 1 or c_in != c_out:
+            self.downsample = nn.Sequential(nn.Conv2d(c_in, c_out, 1, stride, bias=False), _gn(c_out))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        identity = x if self.downsample is None else self.downsample(x)
+        out = F.relu(self.norm1(self.conv1(x)))
+        out = self.norm2(self.conv2(out))
+        return F.relu(out + identity)
+
+
+class ResNet18GN(nn.Module):
+    """ResNet-18 (He et al. 2016) with GroupNorm. ``(B, 3, H, W) -> (B, 512)``."""
+
+    out_dim = 512
+
+    def __init__(self):
+        super().__init__()
+        self.stem = nn.Sequential(
+            nn.Conv2d(3, 64, 7, 2, 3, bias=False), _gn(64), nn.ReLU(), nn.MaxPool2d(3, 2, 1)
+        )
+        layers, c_in = [], 64
+        for c_out, stride in ((64, 1), (128, 2), (256, 2), (512, 2)):
+            layers += [_BasicBlock(c_in, c_out, stride), _BasicBlock(c_out, c_out, 1)]
+            c_in = c_out
+        self.layers = nn.Sequential(*layers)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.layers(self.stem(x)).mean(dim=(2, 3))
+
+
+class SmallConvEncoder(nn.Module):
+    """Four stride-2 convolutions with GroupNorm and ReLU, then a global average
+    pool and a linear layer. ``(B, 3, H, W) -> (B, out_dim)``; ~0.1M parameters.
+
+    The first layer is narrow (16 channels) because at batch 64 and 84 px it
+    dominates the cost of a whole stage-1 training step on a CPU.
+    """
+
+    def __init__(self, out_dim: int = 128, widths: tuple[int, ...] = (16, 32, 64, 128)):
+        super().__init__()
+        layers, c_in = [], 3
+        for i, c_out in enumerate(widths):
+            kernel = 5 if i == 0 else 3
+            layers += [nn.Conv2d(c_in, c_out, kernel, 2, kernel // 2), _gn(c_out), nn.ReLU()]
+            c_in = c_out
+        self.convs = nn.Sequential(*layers)
+        self.proj = nn.Linear(c_in, out_dim)
+        self.out_dim = out_dim
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.proj(self.convs(x).mean(dim=(2, 3)))
+
+
+def make_image_encoder(name: str) -> nn.Module:
+    """``resnet18`` or ``small``."""
+    if name == "resnet18":
+        return ResNet18GN()
+    if name == "small":
+        return SmallConvEncoder()
+    raise ValueError(f"unknown image encoder {name!r}; choose 'resnet18' or 'small'")
+
+
+def crop_images(images: torch.Tensor, size: tuple[int, int], train: bool,
+                generator: torch.Generator | None = None) -> torch.Tensor:
+    """Random crop (training) or centre crop (evaluation) to ``size`` = (h, w).
+
+    ``images``: (B, C, H, W). Each image of the batch gets its own random offset.
+    """
+    _, _, height, width = images.shape
+    h, w = size
+    if (h, w) == (height, width):
+        return images
+    if h > height or w > width:
+        raise ValueError(f"crop {size} larger than images {(height, width)}")
+    if not train:
+        top, left = (height - h) // 2, (width - w) // 2
+        return images[:, :, top : top + h, left : left + w]
+    b = images.shape[0]
+    tops = torch.randint(0, height - h + 1, (b,), generator=generator)
+    lefts = torch.randint(0, width - w + 1, (b,), generator=generator)
+    rows = tops[:, None] + torch.arange(h)[None]  # (B, h)
+    cols = lefts[:, None] + torch.arange(w)[None]  # (B, w)
+    batch = torch.arange(b)[:, None, None]
+    # gather (B, h, w) pixel positions from the channel-last view
+    out = images.permute(0, 2, 3, 1)[batch, rows[:, :, None], cols[:, None, :]]
+    return out.permute(0, 3, 1, 2).contiguous()
+
+
+def uint8_to_unit(images: torch.Tensor) -> torch.Tensor:
+    """(B, H, W, 3) uint8 -> (B, 3, H, W) float in [-1, 1]."""
+    return images.permute(0, 3, 1, 2).float().div(127.5).sub(1.0)

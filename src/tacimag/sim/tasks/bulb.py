@@ -1,0 +1,334 @@
+"""``bulb``: screw a loose light bulb into its socket, re-grasping as one would by hand.
+
+Geometry (mm). The socket (random position within +-40 x +-40) is a cylinder of
+radius 12, 16 tall, with a bottom contact whose top is 4 above the table. The
+bulb (30 g) is a G40-style globe: a glass sphere of radius 20 (40 across; the
+gripper opens to 52) on an E14-style screw base of radius 7 and length 16,
+ending in a solder tip (a sphere of radius 2) that presses on the socket's
+bottom contact when the bulb is seated. The thread is not collision geometry:
+the bulb has a hinge about its axis (world z) and a slide along it, coupled by
+an equality constraint ``slide = pitch / (2 pi) * hinge`` with a 2.5 mm pitch
+(right-handed: turning clockwise seen from above, i.e. negative rotation about
+z, screws it in), and joint friction (3 mN m) so that it neither spins freely
+nor screws itself in under its weight. Seated means hinge = slide = 0; the
+episode starts 0.5-1.5 turns (1.25-3.75 mm) short of it. What the gel can feel
+is tactile-only meshes: 24 shallow ribs (0.3 deep) on the glass, where the pads
+grasp, and the thread (0.5 deep) on the base; the cameras see the thread too.
+
+Success ("the light comes on"): the bulb is within 0.25 mm (0.1 turn) of its
+seated depth and its tip presses on the bottom contact with at least 1.5 N,
+i.e. it has been screwed home with some torque. The glass then glows (its
+material turns emissive), which the cameras see.
+
+Expert (privileged state, reacts to contact): it moves above the bulb, opens,
+descends around the glass and closes until both pads feel 1.5 N, turns
+clockwise by 0.6 rad (12 rotation actions of 0.05 rad about world z) while
+following the bulb down, opens until the pads are free, turns back and grasps
+again; it repeats until the tip-contact force reaches the threshold (then it
+stops turning). A cycle takes about 30 steps, 1.5 turns about 480, hence the
+600-step limit.
+"""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+
+from tacimag.sim.meshes import to_binary_stl
+from tacimag.sim.scene import TaskScene
+from tacimag.sim.tasks.base import Expert, Task, move_towards
+
+PITCH = 0.0025  # m per turn
+LEAD = PITCH / (2 * np.pi)  # m per rad
+SOCKET_RADIUS = 0.012
+SOCKET_HEIGHT = 0.016
+CONTACT_TOP = 0.004  # top of the socket's bottom contact: the seated bulb's origin
+BASE_RADIUS = 0.007
+BASE_BOTTOM, BASE_TOP = 0.001, 0.017  # screw base, in the bulb frame
+THREAD_DEPTH = 0.0005
+TIP_RADIUS = 0.002
+GLASS_RADIUS = 0.020
+GLASS_Z = 0.034  # glass centre in the bulb frame
+RIBS = 24
+RIB_DEPTH = 0.0003
+BULB_MASS = 0.03
+HINGE_FRICTION = 0.003  # N m
+LOOSENESS_TURNS = (0.5, 1.5)
+SEATED_TOLERANCE = 0.00025  # m of slide, 0.1 turn
+LIGHT_FORCE = 1.5  # N on the bottom contact
+TURN_PER_GRASP = 0.6  # rad
+GLOW = np.array([1.0, 0.85, 0.35, 1.0])
+UNLIT = np.array([0.93, 0.93, 0.88, 1.0])
+
+
+# ---------------------------------------------------------------------- meshes
+def _grid_faces(rows: int, cols: int, offset: int = 0, wrap: bool = True) -> np.ndarray:
+    """Quads of a (rows, cols) vertex grid, columns wrapping around; CCW seen from outside
+    when rows go up (+z) and columns go counter-clockwise."""
+    r, c = np.meshgrid(np.arange(rows - 1), np.arange(cols if wrap else cols - 1), indexing="ij")
+    a = offset + r * cols + c
+    b = offset + r * cols + (c + 1) % cols
+    up_a, up_b = a + cols, b + cols
+    return np.concatenate(
+        [np.stack([a, b, up_b], -1).reshape(-1, 3), np.stack([a, up_b, up_a], -1).reshape(-1, 3)]
+    )
+
+
+def threaded_base(columns: int = 48, rows: int = 65) -> tuple[np.ndarray, np.ndarray]:
+    """The screw base: a closed cylinder whose radius follows a right-hand thread."""
+    theta = np.linspace(0.0, 2 * np.pi, columns, endpoint=False)
+    z = np.linspace(BASE_BOTTOM, BASE_TOP, rows)
+    zz, tt = np.meshgrid(z, theta, indexing="ij")
+    phase = 2 * np.pi * (zz / PITCH - tt / (2 * np.pi))
+    radius = BASE_RADIUS - THREAD_DEPTH * (0.5 - 0.5 * np.cos(phase))
+    side = np.stack([radius * np.cos(tt), radius * np.sin(tt), zz], -1).reshape(-1, 3)
+    n = len(side)
+    verts = np.concatenate([side, [[0.0, 0.0, BASE_BOTTOM], [0.0, 0.0, BASE_TOP]]])
+    i = np.arange(columns)
+    j = (i + 1) % columns
+    top = (rows - 1) * columns
+    faces = np.concatenate([
+        _grid_faces(rows, columns),
+        np.stack([np.full(columns, n), j, i], 1),  # bottom cap, facing -z
+        np.stack([np.full(columns, n + 1), top + i, top + j], 1),  # top cap, facing +z
+    ])
+    return verts, faces
+
+
+def ribbed_glass(columns: int = 144, rings: int = 48) -> tuple[np.ndarray, np.ndarray]:
+    """The glass globe, centred at 0, with ``RIBS`` shallow vertical ribs."""
+    theta = np.linspace(0.0, 2 * np.pi, columns, endpoint=False)
+    polar = np.linspace(0.0, np.pi, rings + 1)[1:-1][::-1]  # bottom ring first
+    pp, tt = np.meshgrid(polar, theta, indexing="ij")
+    groove = 0.5 - 0.5 * np.cos(RIBS * tt)
+    radius = GLASS_RADIUS - RIB_DEPTH * groove * np.sin(pp) ** 2
+    ring_verts = np.stack(
+        [radius * np.sin(pp) * np.cos(tt), radius * np.sin(pp) * np.sin(tt), radius * np.cos(pp)],
+        -1,
+    ).reshape(-1, 3)
+    n = len(ring_verts)
+    verts = np.concatenate([ring_verts, [[0.0, 0.0, -GLASS_RADIUS], [0.0, 0.0, GLASS_RADIUS]]])
+    i = np.arange(columns)
+    j = (i + 1) % columns
+    top = (rings - 2) * columns
+    faces = np.concatenate([
+        _grid_faces(rings - 1, columns),
+        np.stack([np.full(columns, n), j, i], 1),
+        np.stack([np.full(columns, n + 1), top + i, top + j], 1),
+    ])
+    return verts, faces
+
+
+def _equality_fragment(equality: str) -> dict[str, str]:
+    """Where the scene takes an ``<equality>`` fragment.
+
+    :class:`TaskScene` has no field for one yet; MJCF accepts a second
+    ``<equality>`` section, so until it has, the fragment closes and reopens the
+    ``<contact>`` section around its own.
+    """
+    if "equality" in getattr(TaskScene, "__dataclass_fields__", {}):
+        return {"equality": equality}
+    return {"contact": f"</contact><equality>{equality}</equality><contact>"}
+
+
+class BulbInstallation(Task):
+    name = "bulb"
+    camera = "wrist"
+    uses_gripper = True
+    max_episode_steps = 600
+
+    def scene(self) -> TaskScene:
+        meshes = {
+            "bulb_base.stl": to_binary_stl(*threaded_base()),
+            "bulb_glass.stl": to_binary_stl(*ribbed_glass()),
+        }
+        assets = f"""
+    <mesh name="bulb_base" file="bulb_base.stl"/>
+    <mesh name="bulb_glass" file="bulb_glass.stl"/>
+    <material name="bulb_glass" rgba="{' '.join(map(str, UNLIT))}" specular="0.8"
+              shininess="0.9" emission="0"/>
+    <material name="bulb_base" rgba="0.75 0.72 0.6 1" specular="0.7" shininess="0.6"/>
+    <material name="socket" rgba="0.15 0.15 0.16 1" specular="0.2"/>
+    <material name="socket_contact" rgba="0.8 0.6 0.3 1"/>"""
+        iz = 0.4 * BULB_MASS * GLASS_RADIUS**2
+        ix = iz + BULB_MASS * 0.5 * (GLASS_Z - 0.01) ** 2
+        socket = f"""
+    <body name="socket" mocap="true" pos="0 0 0">
+      <geom class="visual" name="socket" type="cylinder" material="socket"
+            pos="0 0 {SOCKET_HEIGHT / 2}" size="{SOCKET_RADIUS} {SOCKET_HEIGHT / 2}"/>
+      <geom class="collision" name="socket_contact" type="box" material="socket_contact"
+            pos="0 0 {CONTACT_TOP - 0.001}" size="0.003 0.003 0.001"/>
+      <body name="bulb" pos="0 0 {CONTACT_TOP}">
+        <joint name="bulb_slide" type="slide" axis="0 0 1" range="-0.001 0.0065"
+               damping="2"/>
+        <joint name="bulb_hinge" type="hinge" axis="0 0 1" frictionloss="{HINGE_FRICTION}"
+               damping="0.0005" armature="1e-5"/>
+        <inertial pos="0 0 {GLASS_Z - 0.01}" mass="{BULB_MASS}"
+                  diaginertia="{ix:.3e} {ix:.3e} {iz:.3e}"/>
+        <geom class="collision" name="bulb_tip" type="sphere" size="{TIP_RADIUS}"
+              pos="0 0 {TIP_RADIUS}" priority="2" solref="0.004 1"/>
+        <geom class="solid" name="bulb_glass" type="sphere" size="{GLASS_RADIUS}"
+              pos="0 0 {GLASS_Z}" material="bulb_glass" contype="1" conaffinity="1"/>
+        <geom class="tactile" name="bulb_glass_tactile" type="mesh" mesh="bulb_glass"
+              pos="0 0 {GLASS_Z}"/>
+        <geom class="visual" name="bulb_base" type="mesh" mesh="bulb_base"
+              material="bulb_base"/>
+        <geom class="tactile" name="bulb_base_tactile" type="mesh" mesh="bulb_base"/>
+      </body>
+    </body>"""
+        equality = (
+            f'<joint name="bulb_thread" joint1="bulb_slide" joint2="bulb_hinge" '
+            f'polycoef="0 {LEAD:.8f} 0 0 0" solref="0.005 1"/>'
+        )
+        return TaskScene(
+            worldbody=socket, assets=assets, mesh_files=meshes, **_equality_fragment(equality)
+        )
+
+    # ------------------------------------------------------------------ state
+    def _ids(self, env) -> None:
+        m = env.model
+        if getattr(self, "_model", None) is m:
+            return
+        self._model = m
+        self.slide_adr = m.joint("bulb_slide").qposadr[0]
+        self.hinge_adr = m.joint("bulb_hinge").qposadr[0]
+        self.tip_geom = m.geom("bulb_tip").id
+        self.contact_geom = m.geom("socket_contact").id
+        self.glass_geom = m.geom("bulb_glass").id
+        self.glass_material = m.material("bulb_glass").id
+
+    def reset(self, env, rng: np.random.Generator, options: dict | None = None) -> None:
+        """Options: ``turns`` (float) fixes how many turns the bulb is short of seated."""
+        self._ids(env)
+        m, d = env.model, env.data
+        socket_xy = rng.uniform(-0.04, 0.04, size=2)
+        d.mocap_pos[m.body("socket").mocapid[0]] = [*socket_xy, 0.0]
+        drawn = rng.uniform(*LOOSENESS_TURNS)
+        self.turns = float((options or {}).get("turns", drawn))
+        if not 0.0 <= self.turns <= 2.5:
+            raise ValueError(f"turns must be in [0, 2.5], got {self.turns!r}")
+        hinge = 2 * np.pi * self.turns
+        d.qpos[self.hinge_adr] = hinge
+        d.qpos[self.slide_adr] = LEAD * hinge
+        self._set_light(env, False)
+        glass = self.glass_centre_at(socket_xy, LEAD * hinge)
+        start = glass + [*rng.uniform(-0.01, 0.01, size=2), rng.uniform(0.03, 0.05)]
+        yaw = rng.uniform(-np.pi / 2, np.pi / 2)
+        env.set_gripper_pose(start, [np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)], opening=0.05)
+        env.set_finger_target(-1.0)
+        env.settle(steps=3)
+
+    @staticmethod
+    def glass_centre_at(socket_xy, slide: float) -> np.ndarray:
+        return np.array([socket_xy[0], socket_xy[1], CONTACT_TOP + slide + GLASS_Z])
+
+    def glass_centre(self, env) -> np.ndarray:
+        return env.data.geom_xpos[self.glass_geom].copy()
+
+    def depth_to_go(self, env) -> float:
+        """How far (m) the bulb still is above its seated depth."""
+        return float(env.data.qpos[self.slide_adr])
+
+    def contact_force(self, env) -> float:
+        """Normal force (N) of the bulb's tip on the socket's bottom contact."""
+        return env.geom_contact_force(self.tip_geom, self.contact_geom)
+
+    def _set_light(self, env, on: bool) -> None:
+        m = env.model
+        m.mat_emission[self.glass_material] = 0.8 if on else 0.0
+        m.mat_rgba[self.glass_material] = GLOW if on else UNLIT
+
+    def success(self, env) -> bool:
+        """Seated and pressed; also switches the light on/off so that cameras see it."""
+        self._ids(env)
+        lit = bool(
+            self.depth_to_go(env) < SEATED_TOLERANCE and self.contact_force(env) >= LIGHT_FORCE
+        )
+        self._set_light(env, lit)
+        return lit
+
+    def privileged_state(self, env) -> dict[str, np.ndarray]:
+        return {
+            "bulb_angle": np.array([env.data.qpos[self.hinge_adr]], dtype=np.float32),
+            "depth_to_go": np.array([self.depth_to_go(env)], dtype=np.float32),
+            "contact_force": np.array([self.contact_force(env)], dtype=np.float32),
+            "glass_pos": self.glass_centre(env).astype(np.float32),
+        }
+
+    def expert(self, env, rng: np.random.Generator) -> Expert:
+        return BulbInstallationExpert(self, env, rng)
+
+
+def _wrap(angle: float) -> float:
+    return float((angle + np.pi) % (2 * np.pi) - np.pi)
+
+
+def _yaw(quat_wxyz: np.ndarray) -> float:
+    w, x, y, z = quat_wxyz
+    return float(np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)))
+
+
+def _tilt_correction(quat_wxyz: np.ndarray, gain: float = 1.0) -> np.ndarray:
+    """World x, y rotation action that brings the gripper's z axis back to vertical."""
+    z_axis = np.empty(3)
+    mujoco.mju_rotVecQuat(z_axis, np.array([0.0, 0.0, 1.0]), np.asarray(quat_wxyz, dtype=float))
+    # rotation taking z_axis to world z: axis z_axis x e_z, angle ~ its norm
+    axis_angle = np.cross(z_axis, [0.0, 0.0, 1.0])
+    return np.clip(gain * axis_angle[:2] / 0.05, -1.0, 1.0)
+
+
+class BulbInstallationExpert(Expert):
+    """Grasp, turn 0.6 rad, let go, turn back, grasp again -- until the bulb is home."""
+
+    def __init__(self, task: BulbInstallation, env, rng: np.random.Generator):
+        task._ids(env)
+        self.task, self.env = task, env
+        self.phase = "approach"
+        self.timer = 0
+        self.grasp_force = 1.5  # N on each pad
+        self.free_force = 0.05  # N: below this on both pads the glass is let go
+        self.yaw_grasp = 0.0
+        self.pads = [env.model.geom(f"gel_{s}").id for s in ("left", "right")]
+
+    def _pad_forces(self) -> list[float]:
+        return [self.env.geom_contact_force(p, self.task.glass_geom) for p in self.pads]
+
+    def act(self, obs) -> np.ndarray:
+        env, task = self.env, self.task
+        tcp, glass = env.tcp_pos, task.glass_centre(env)
+        # yaw is commanded on the target (mocap) orientation, which the gripper follows
+        commanded_yaw = _yaw(env.data.mocap_quat[0])
+        yaw_goal = commanded_yaw
+        grip = 1.0
+        target = glass.copy()
+        if self.phase == "approach":
+            target, grip = glass + [0.0, 0.0, 0.035], -1.0
+            if np.linalg.norm(target - tcp) < 0.0025:
+                self.phase = "descend"
+        elif self.phase == "descend":
+            grip = -1.0
+            if np.linalg.norm(target - tcp) < 0.0015:
+                self.phase, self.timer = "close", 0
+        elif self.phase == "close":
+            self.timer += 1
+            if min(self._pad_forces()) > self.grasp_force and self.timer >= 2:
+                self.phase, self.yaw_grasp = "turn", commanded_yaw
+        elif self.phase == "turn":
+            pressed = task.contact_force(env) >= LIGHT_FORCE
+            if not pressed:  # stop turning once the torque has pressed it home
+                yaw_goal = self.yaw_grasp - TURN_PER_GRASP
+                if _wrap(yaw_goal - commanded_yaw) >= -1e-3:
+                    self.phase, self.timer = "release", 0
+        elif self.phase == "release":
+            grip = -1.0
+            self.timer += 1
+            if max(self._pad_forces()) < self.free_force and self.timer >= 2:
+                self.phase = "return"
+        else:  # return: turn back with the fingers open, then grasp again
+            grip, yaw_goal = -1.0, self.yaw_grasp
+            if abs(_wrap(yaw_goal - commanded_yaw)) < 1e-3:
+                self.phase, self.timer = "close", 0
+        step = move_towards(tcp, target, 0.01)
+        rz = np.clip(_wrap(yaw_goal - commanded_yaw) / 0.05, -1.0, 1.0)
+        rotation = np.array([*_tilt_correction(env.tcp_quat), rz])
+        return np.concatenate([step, rotation, [grip]]).astype(np.float32)
