@@ -86,7 +86,16 @@ def cmd_render(args) -> int:
             f"{args.path} has episodes 0..{len(store) - 1}; got --episode {args.episode}"
         )
     episode = store.episode(args.episode)
-    out = render_episode(episode, args.out, fps=args.fps, overwrite=args.overwrite)
+    extra = None
+    if args.imagination:
+        from tacimag.evaluation.fidelity import check_model_matches_data, imagine_frames
+        from tacimag.imagination.pretrained import load_pretrained
+
+        model = load_pretrained(args.imagination)
+        check_model_matches_data(model, store)
+        key = model.spec.target_key
+        extra = {f"imagined {key.replace('tactile_', '')}": imagine_frames(model, episode)}
+    out = render_episode(episode, args.out, fps=args.fps, overwrite=args.overwrite, extra=extra)
     print(f"wrote {out}")
     return 0
 
@@ -95,10 +104,51 @@ def cmd_bench(args) -> int:
     if args.what == "sim":
         from tacimag.sim.bench import bench_sim, format_bench_sim
 
-        result = bench_sim(args.task, args.preset, steps=args.steps)
-        print(json.dumps(result, indent=2) if args.json else format_bench_sim(result))
+        presets = ("quick", "paper") if args.preset == "all" else (args.preset,)
+        results = [bench_sim(args.task, preset, steps=args.steps) for preset in presets]
+        if args.json:
+            print(json.dumps(results[0] if len(results) == 1 else results, indent=2))
+        else:
+            print("\n".join(format_bench_sim(r) for r in results))
+        return 0
+    if args.what == "imagination":
+        from tacimag.imagination.bench import bench_imagination, format_bench_imagination
+
+        presets = ("quick", "paper") if args.preset == "all" else (args.preset,)
+        rows = bench_imagination(presets=presets)
+        print(json.dumps(rows, indent=2) if args.json else format_bench_imagination(rows))
         return 0
     raise ValueError(f"unknown benchmark {args.what!r}")
+
+
+def cmd_train_imagination(args) -> int:
+    from tacimag.imagination.config import ImaginationConfig
+    from tacimag.imagination.train import train_imagination
+
+    overrides = {}
+    if args.steps is not None:
+        overrides["steps"] = args.steps
+    if args.seed is not None:
+        overrides["seed"] = args.seed
+    if args.prediction_type:
+        overrides["prediction_type"] = args.prediction_type
+    if args.camera:
+        overrides["camera"] = args.camera
+    if args.batch_size:
+        overrides["batch_size"] = args.batch_size
+    config = ImaginationConfig.preset(args.preset, args.modality, **overrides)
+    out = train_imagination(args.data, args.out, config)
+    print(f"imagination model: {out}")
+    return 0
+
+
+def cmd_eval_imagination(args) -> int:
+    from tacimag.evaluation.fidelity import evaluate_imagination, print_report
+
+    report = evaluate_imagination(args.model, args.data, split=args.split, out=args.out,
+                                  max_frames=args.max_frames)
+    print(print_report(report, args.json))
+    return 0
 
 
 def cmd_demo(args) -> int:
@@ -159,12 +209,35 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help=".mp4, .gif, or a folder for PNG frames")
     p.add_argument("--fps", type=int, default=20)
     p.add_argument("--overwrite", action="store_true")
+    p.add_argument("--imagination", metavar="MODEL",
+                   help="also show this imagination model's tactile beside the real one")
     p.set_defaults(func=cmd_render)
 
-    p = sub.add_parser("bench", help="benchmarks")
-    p.add_argument("what", choices=["sim"])
-    p.add_argument("--task", default="pih")
+    p = sub.add_parser("train-imagination", help="train a stage-1 tactile imagination model")
+    p.add_argument("--data", required=True)
+    p.add_argument("--modality", required=True, choices=["tacff", "tacrgb"])
+    p.add_argument("--out", required=True, help="model folder; rerunning resumes it")
     p.add_argument("--preset", default="quick", choices=["quick", "paper"])
+    p.add_argument("--steps", type=int)
+    p.add_argument("--seed", type=int)
+    p.add_argument("--batch-size", type=int)
+    p.add_argument("--camera", help="camera key to condition on (default: the task's camera)")
+    p.add_argument("--prediction-type", choices=["epsilon", "sample"])
+    p.set_defaults(func=cmd_train_imagination)
+
+    p = sub.add_parser("eval-imagination", help="imagination fidelity on held-out episodes")
+    p.add_argument("--model", required=True)
+    p.add_argument("--data", required=True)
+    p.add_argument("--split", default="val", choices=["val", "train", "all"])
+    p.add_argument("--out", help="folder for metrics.json, metrics.md, figures (default: model)")
+    p.add_argument("--max-frames", type=int)
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_eval_imagination)
+
+    p = sub.add_parser("bench", help="benchmarks")
+    p.add_argument("what", choices=["sim", "imagination"])
+    p.add_argument("--task", default="pih")
+    p.add_argument("--preset", default="quick", choices=["quick", "paper", "all"])
     p.add_argument("--steps", type=int, default=400)
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_bench)
@@ -181,12 +254,13 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     from tacimag.data.store import DatasetError
+    from tacimag.models.errors import CheckpointError
     from tacimag.sim.gl import RenderingUnavailable
 
     try:
         return args.func(args)
-    except (ValueError, DatasetError, FileExistsError, FileNotFoundError, RenderingUnavailable,
-            RuntimeError) as exc:
+    except (ValueError, DatasetError, CheckpointError, FileExistsError, FileNotFoundError,
+            RenderingUnavailable, RuntimeError) as exc:
         message = " ".join(str(exc).split())
         print(f"tacimag: error: {message}", file=sys.stderr)
         return 2

@@ -16,11 +16,19 @@ GRIPPER_KEY = "gripper"
 
 def split_episodes(n_episodes: int, val_fraction: float = 0.1, seed: int = 0
                    ) -> tuple[list[int], list[int]]:
-    """Deterministic train / validation episode ids (at least one of each when n >= 2)."""
+    """Deterministic train / validation episode ids.
+
+    With ``val_fraction > 0`` and at least two episodes, at least one episode is
+    held out and at least one is kept for training.
+    """
     if n_episodes < 1:
         raise ValueError("the dataset has no episodes")
+    if not 0.0 <= val_fraction < 1.0:
+        raise ValueError(f"val_fraction must be in [0, 1), got {val_fraction}")
     order = np.random.default_rng(seed).permutation(n_episodes)
-    n_val = 0 if n_episodes < 2 else max(1, int(round(val_fraction * n_episodes)))
+    n_val = 0
+    if val_fraction > 0 and n_episodes >= 2:
+        n_val = min(n_episodes - 1, max(1, int(round(val_fraction * n_episodes))))
     return sorted(order[n_val:].tolist()), sorted(order[:n_val].tolist())
 
 

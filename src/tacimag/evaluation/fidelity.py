@@ -119,7 +119,8 @@ def denoising_figure(model: TactileImagination, obs: dict, real: np.ndarray, see
     generator = torch.Generator().manual_seed(seed)
     batch = {k: torch.as_tensor(np.asarray(v[:1])) for k, v in obs.items()}
     with torch.no_grad():
-        _, sequence = model.sample(model.condition(batch), generator=generator, return_sequence=True)
+        cond = model.condition(batch)
+        _, sequence = model.sample(cond, generator=generator, return_sequence=True)
         images = [(k, model.unnormalize_target(x).cpu().numpy()[0]) for k, x in sequence]
     modality = model.spec.modality
     max_force = float(np.abs(real).max()) if modality == "tacff" else 0.0
@@ -177,8 +178,8 @@ def evaluate_imagination(model_dir: str, data: str, split: str = "val", out: str
                              cv2.COLOR_RGB2BGR))
     strongest = picks[-1]
     obs = {k: frames[k][strongest : strongest + 1] for k in model.required_keys}
-    cv2.imwrite(str(out_dir / "denoising.png"),
-                cv2.cvtColor(denoising_figure(model, obs, real[strongest], seed), cv2.COLOR_RGB2BGR))
+    sequence = denoising_figure(model, obs, real[strongest], seed)
+    cv2.imwrite(str(out_dir / "denoising.png"), cv2.cvtColor(sequence, cv2.COLOR_RGB2BGR))
     report["table"] = table
     report["files"] = [str(out_dir / n) for n in ("metrics.json", "metrics.md", "samples.png",
                                                   "denoising.png")]

@@ -30,8 +30,11 @@ class ImaginationConfig:
         tacrgb_size: internal (H, W) at which TacRGB is generated; results
             are resized to the sensor's resolution.
         tacrgb_unshuffle: space-to-depth factor before the TacRGB U-Net.
-        prediction_type: ``epsilon`` (the paper's text) or ``sample`` (the
-            authors' code).
+        prediction_type: ``sample`` (the authors' code; the default) or
+            ``epsilon`` (the paper's text). On small data ``sample`` learns far
+            faster: overfitting 8 force fields for 600 steps, DDIM-10 samples
+            correlate 0.999 with their targets with ``sample`` and 0.1-0.3 with
+            ``epsilon``.
         num_train_timesteps / num_inference_steps: DDPM steps / DDIM steps.
     Training:
         steps, batch_size, lr, weight_decay, warmup_steps, ema_power,
@@ -47,7 +50,7 @@ class ImaginationConfig:
     block_channels: tuple[int, ...] = (32, 64)
     tacrgb_size: tuple[int, int] = (64, 80)
     tacrgb_unshuffle: int = 4
-    prediction_type: str = "epsilon"
+    prediction_type: str = "sample"
     num_train_timesteps: int = 100
     num_inference_steps: int = 10
     state_embed_dim: int = 64
@@ -77,7 +80,7 @@ class ImaginationConfig:
         base = cls(
             modality=modality, encoder="resnet18", block_channels=(64, 128, 256)
             if modality == "tacrgb" else (64, 128), tacrgb_size=(120, 160), tacrgb_unshuffle=4,
-            prediction_type="sample", steps=50000, batch_size=64, lr=1e-4, warmup_steps=500,
+            steps=50000, batch_size=64, lr=1e-4, warmup_steps=500,
             mixed_precision="bf16", val_every=2000, checkpoint_every=2000,
         )
         return replace(base, **overrides)

@@ -131,8 +131,8 @@ class TactileImagination(nn.Module):
         if spec.modality == "tacrgb":
             if background is None:
                 raise ValueError("a TacRGB model needs the sensor's background frame")
-            bg = self._resize(torch.from_numpy(np.asarray(background)).permute(2, 0, 1)[None].float(),
-                              self.target_chw[1:])[0]
+            frame = torch.from_numpy(np.asarray(background)).permute(2, 0, 1)[None].float()
+            bg = self._resize(frame, self.target_chw[1:])[0]
         self.register_buffer("background", bg)  # TacRGB: (3, h, w) in 0..255 units
         self.noise_scheduler, self.sampler = make_schedulers(config)
 
@@ -192,7 +192,11 @@ class TactileImagination(nn.Module):
     @torch.no_grad()
     def sample(self, cond: torch.Tensor, num_steps: int | None = None,
                generator: torch.Generator | None = None, return_sequence: bool = False):
-        """DDIM from noise to a normalised target (B, C, h, w); optionally every step's x_0 estimate."""
+        """DDIM from noise to a normalised target (B, C, h, w).
+
+        With ``return_sequence`` also returns [(k, x_0 estimate at step k)], starting
+        with the initial noise at k = num_train_timesteps.
+        """
         steps = num_steps or self.config.num_inference_steps
         self.sampler.set_timesteps(steps)
         x = torch.randn((len(cond), *self.target_chw), generator=generator).to(cond.device)

@@ -41,7 +41,9 @@ def read_model_config(folder: str | Path) -> dict:
         raise CheckpointError(f"{folder}: no such imagination model folder")
     meta = read_json(folder / "config.json")
     if meta.get("kind") != KIND:
-        raise CheckpointError(f"{folder}: not a tacimag imagination model (kind={meta.get('kind')!r})")
+        raise CheckpointError(
+            f"{folder}: not a tacimag imagination model (kind={meta.get('kind')!r})"
+        )
     if meta.get("format_version") != FORMAT_VERSION:
         raise CheckpointError(f"{folder}: unsupported format version {meta.get('format_version')}")
     return meta

@@ -67,7 +67,9 @@ def prepare_data(data: str, config: ImaginationConfig) -> dict:
     keys = [camera, *keys_state, target_key]
     train = load_frames(store, keys, train_ids)
     val = load_frames(store, keys, val_ids) if val_ids else None
-    background = sensor_background(store, train[target_key]) if config.modality == "tacrgb" else None
+    background = None
+    if config.modality == "tacrgb":
+        background = sensor_background(store, train[target_key])
     spec = fit_spec(store.attrs.get("task", "unknown"), config.modality, camera, keys_state, train,
                     state_vector(train, keys_state), background)
 
@@ -110,7 +112,8 @@ def validation_loss(model: TactileImagination, frames: dict[str, torch.Tensor], 
 
 
 def _run_identity(data: str, config: ImaginationConfig) -> dict:
-    return {"data": str(Path(data).resolve()), "config": config.to_dict()}
+    """What makes a run: its data and configuration (JSON-normalised for comparison)."""
+    return json.loads(json.dumps({"data": str(Path(data).resolve()), "config": config.to_dict()}))
 
 
 def train_imagination(data: str, out: str, config: ImaginationConfig, progress: bool = True
@@ -136,7 +139,8 @@ def train_imagination(data: str, out: str, config: ImaginationConfig, progress: 
     torch.manual_seed(config.seed)
     prepared = prepare_data(data, config)
     model = TactileImagination(config, prepared["spec"], prepared["background"])
-    optimizer = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    optimizer = torch.optim.AdamW(model.parameters(), lr=config.lr,
+                                  weight_decay=config.weight_decay)
     lr_schedule = get_cosine_schedule_with_warmup(optimizer, config.warmup_steps, config.steps)
     ema = EMA(model, power=config.ema_power)
 

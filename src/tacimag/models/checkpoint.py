@@ -17,9 +17,11 @@ import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
+from tacimag.models.errors import CheckpointError
 
-class CheckpointError(ValueError):
-    """A checkpoint is missing, truncated, or does not match what loads it."""
+__all__ = ["CheckpointError", "read_json", "write_json", "read_tensors", "write_tensors",
+           "load_module_state", "optimizer_tensors", "load_optimizer", "save_training_state",
+           "latest_training_state"]
 
 
 def write_json(obj: Any, path: str | Path) -> None:

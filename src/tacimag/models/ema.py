@@ -35,7 +35,8 @@ class EMA:
 
     def state_tensors(self) -> dict[str, torch.Tensor]:
         """Flat tensors for a safetensors checkpoint (``ema.<param name>``)."""
-        out = {f"ema.{n}": p.detach().contiguous() for n, p in zip(self._names, self._ema.shadow_params)}
+        pairs = zip(self._names, self._ema.shadow_params)
+        out = {f"ema.{n}": p.detach().contiguous() for n, p in pairs}
         out["ema_step"] = torch.tensor(self._ema.optimization_step, dtype=torch.int64)
         return out
 

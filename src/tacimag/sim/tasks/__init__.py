@@ -4,9 +4,13 @@ from __future__ import annotations
 
 from tacimag.sim.tasks.base import Expert, Task
 from tacimag.sim.tasks.pih import PegInHole
+from tacimag.sim.tasks.plug import PlugInsertion
 from tacimag.sim.tasks.sorting import BallSorting
+from tacimag.sim.tasks.usb import UsbInsertion
 
 TASKS: dict[str, type[Task]] = {
+    "usb": UsbInsertion,
+    "plug": PlugInsertion,
     "pih": PegInHole,
     "sorting": BallSorting,
 }

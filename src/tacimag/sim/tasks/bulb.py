@@ -7,13 +7,15 @@ gripper opens to 52) on an E14-style screw base of radius 7 and length 16,
 ending in a solder tip (a sphere of radius 2) that presses on the socket's
 bottom contact when the bulb is seated. The thread is not collision geometry:
 the bulb has a hinge about its axis (world z) and a slide along it, coupled by
-an equality constraint ``slide = pitch / (2 pi) * hinge`` with a 2.5 mm pitch
+an equality constraint ``hinge = 2 pi / pitch * slide`` with a 2.5 mm pitch
 (right-handed: turning clockwise seen from above, i.e. negative rotation about
 z, screws it in), and joint friction (3 mN m) so that it neither spins freely
 nor screws itself in under its weight. Seated means hinge = slide = 0; the
 episode starts 0.5-1.5 turns (1.25-3.75 mm) short of it. What the gel can feel
-is tactile-only meshes: 24 shallow ribs (0.3 deep) on the glass, where the pads
-grasp, and the thread (0.5 deep) on the base; the cameras see the thread too.
+is tactile-only meshes: 24 narrow grooves (0.5 deep) ribbing the glass, where
+the pads grasp, and the thread (0.5 deep) on the base. The cameras see
+low-poly meshes. The gripper starts 30-50 above the glass centre, within 10
+of the bulb's axis, open, with a random yaw within +-90 deg.
 
 Success ("the light comes on"): the bulb is within 0.25 mm (0.1 turn) of its
 seated depth and its tip presses on the bottom contact with at least 1.5 N,
@@ -37,6 +39,7 @@ import numpy as np
 from tacimag.sim.meshes import to_binary_stl
 from tacimag.sim.scene import TaskScene
 from tacimag.sim.tasks.base import Expert, Task, move_towards
+from tacimag.sim.tasks.gear import prism_mesh, wrap_angle, yaw_of
 
 PITCH = 0.0025  # m per turn
 LEAD = PITCH / (2 * np.pi)  # m per rad
@@ -50,7 +53,7 @@ TIP_RADIUS = 0.002
 GLASS_RADIUS = 0.020
 GLASS_Z = 0.034  # glass centre in the bulb frame
 RIBS = 24
-RIB_DEPTH = 0.0003
+RIB_DEPTH = 0.0005
 BULB_MASS = 0.03
 HINGE_FRICTION = 0.003  # N m
 LOOSENESS_TURNS = (0.5, 1.5)
@@ -62,19 +65,19 @@ UNLIT = np.array([0.93, 0.93, 0.88, 1.0])
 
 
 # ---------------------------------------------------------------------- meshes
-def _grid_faces(rows: int, cols: int, offset: int = 0, wrap: bool = True) -> np.ndarray:
-    """Quads of a (rows, cols) vertex grid, columns wrapping around; CCW seen from outside
-    when rows go up (+z) and columns go counter-clockwise."""
-    r, c = np.meshgrid(np.arange(rows - 1), np.arange(cols if wrap else cols - 1), indexing="ij")
-    a = offset + r * cols + c
-    b = offset + r * cols + (c + 1) % cols
+def _grid_faces(rows: int, cols: int) -> np.ndarray:
+    """Triangles of a (rows, cols) vertex grid whose columns wrap around; outward
+    winding when rows go up (+z) and columns counter-clockwise."""
+    r, c = np.meshgrid(np.arange(rows - 1), np.arange(cols), indexing="ij")
+    a = r * cols + c
+    b = r * cols + (c + 1) % cols
     up_a, up_b = a + cols, b + cols
     return np.concatenate(
         [np.stack([a, b, up_b], -1).reshape(-1, 3), np.stack([a, up_b, up_a], -1).reshape(-1, 3)]
     )
 
 
-def threaded_base(columns: int = 48, rows: int = 65) -> tuple[np.ndarray, np.ndarray]:
+def threaded_base(columns: int = 40, rows: int = 57) -> tuple[np.ndarray, np.ndarray]:
     """The screw base: a closed cylinder whose radius follows a right-hand thread."""
     theta = np.linspace(0.0, 2 * np.pi, columns, endpoint=False)
     z = np.linspace(BASE_BOTTOM, BASE_TOP, rows)
@@ -95,13 +98,15 @@ def threaded_base(columns: int = 48, rows: int = 65) -> tuple[np.ndarray, np.nda
     return verts, faces
 
 
-def ribbed_glass(columns: int = 144, rings: int = 48) -> tuple[np.ndarray, np.ndarray]:
-    """The glass globe, centred at 0, with ``RIBS`` shallow vertical ribs."""
+def ribbed_glass(columns: int = 120, rings: int = 40, rib_depth: float = RIB_DEPTH
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """The glass globe, centred at 0, with ``RIBS`` narrow vertical grooves
+    (``rib_depth=0``: a plain low-poly sphere)."""
     theta = np.linspace(0.0, 2 * np.pi, columns, endpoint=False)
     polar = np.linspace(0.0, np.pi, rings + 1)[1:-1][::-1]  # bottom ring first
     pp, tt = np.meshgrid(polar, theta, indexing="ij")
-    groove = 0.5 - 0.5 * np.cos(RIBS * tt)
-    radius = GLASS_RADIUS - RIB_DEPTH * groove * np.sin(pp) ** 2
+    groove = np.maximum(np.cos(RIBS * tt), 0.0) ** 3  # narrow grooves between flat lands
+    radius = GLASS_RADIUS - rib_depth * groove * np.sin(pp) ** 2
     ring_verts = np.stack(
         [radius * np.sin(pp) * np.cos(tt), radius * np.sin(pp) * np.sin(tt), radius * np.cos(pp)],
         -1,
@@ -139,12 +144,20 @@ class BulbInstallation(Task):
 
     def scene(self) -> TaskScene:
         meshes = {
-            "bulb_base.stl": to_binary_stl(*threaded_base()),
-            "bulb_glass.stl": to_binary_stl(*ribbed_glass()),
+            "bulb_base_tactile.stl": to_binary_stl(*threaded_base()),
+            "bulb_glass_tactile.stl": to_binary_stl(*ribbed_glass()),
+            # what the cameras see: low-poly (cheap for the software renderer)
+            "bulb_glass.stl": to_binary_stl(*ribbed_glass(32, 16, rib_depth=0.0)),
+            "prism.stl": to_binary_stl(*prism_mesh(1.0, 1.0, sides=20)),
         }
+        base_half = (BASE_TOP - BASE_BOTTOM) / 2
         assets = f"""
-    <mesh name="bulb_base" file="bulb_base.stl"/>
+    <mesh name="bulb_base_tactile" file="bulb_base_tactile.stl"/>
+    <mesh name="bulb_glass_tactile" file="bulb_glass_tactile.stl"/>
     <mesh name="bulb_glass" file="bulb_glass.stl"/>
+    <mesh name="bulb_base" file="prism.stl" scale="{BASE_RADIUS} {BASE_RADIUS} {base_half}"/>
+    <mesh name="socket" file="prism.stl"
+          scale="{SOCKET_RADIUS} {SOCKET_RADIUS} {SOCKET_HEIGHT / 2}"/>
     <material name="bulb_glass" rgba="{' '.join(map(str, UNLIT))}" specular="0.8"
               shininess="0.9" emission="0"/>
     <material name="bulb_base" rgba="0.75 0.72 0.6 1" specular="0.7" shininess="0.6"/>
@@ -154,31 +167,40 @@ class BulbInstallation(Task):
         ix = iz + BULB_MASS * 0.5 * (GLASS_Z - 0.01) ** 2
         socket = f"""
     <body name="socket" mocap="true" pos="0 0 0">
-      <geom class="visual" name="socket" type="cylinder" material="socket"
-            pos="0 0 {SOCKET_HEIGHT / 2}" size="{SOCKET_RADIUS} {SOCKET_HEIGHT / 2}"/>
-      <geom class="collision" name="socket_contact" type="box" material="socket_contact"
-            pos="0 0 {CONTACT_TOP - 0.001}" size="0.003 0.003 0.001"/>
+      <geom class="visual" name="socket" type="mesh" mesh="socket" material="socket"
+            pos="0 0 {SOCKET_HEIGHT / 2}"/>
       <body name="bulb" pos="0 0 {CONTACT_TOP}">
         <joint name="bulb_slide" type="slide" axis="0 0 1" range="-0.001 0.0065"
                damping="2"/>
         <joint name="bulb_hinge" type="hinge" axis="0 0 1" frictionloss="{HINGE_FRICTION}"
-               damping="0.0005" armature="1e-5"/>
+               damping="0.0005" armature="5e-4"/>
         <inertial pos="0 0 {GLASS_Z - 0.01}" mass="{BULB_MASS}"
                   diaginertia="{ix:.3e} {ix:.3e} {iz:.3e}"/>
         <geom class="collision" name="bulb_tip" type="sphere" size="{TIP_RADIUS}"
               pos="0 0 {TIP_RADIUS}" priority="2" solref="0.004 1"/>
-        <geom class="solid" name="bulb_glass" type="sphere" size="{GLASS_RADIUS}"
-              pos="0 0 {GLASS_Z}" material="bulb_glass" contype="1" conaffinity="1"/>
-        <geom class="tactile" name="bulb_glass_tactile" type="mesh" mesh="bulb_glass"
+        <geom class="collision" name="bulb_glass" type="sphere" size="{GLASS_RADIUS}"
+              pos="0 0 {GLASS_Z}"/>
+        <geom class="visual" name="bulb_glass_visual" type="mesh" mesh="bulb_glass"
+              pos="0 0 {GLASS_Z}" material="bulb_glass"/>
+        <geom class="tactile" name="bulb_glass_tactile" type="mesh" mesh="bulb_glass_tactile"
               pos="0 0 {GLASS_Z}"/>
         <geom class="visual" name="bulb_base" type="mesh" mesh="bulb_base"
-              material="bulb_base"/>
-        <geom class="tactile" name="bulb_base_tactile" type="mesh" mesh="bulb_base"/>
+              material="bulb_base" pos="0 0 {(BASE_TOP + BASE_BOTTOM) / 2}"/>
+        <geom class="tactile" name="bulb_base_tactile" type="mesh" mesh="bulb_base_tactile"/>
       </body>
+    </body>
+    <!-- the bottom contact is its own body: MuJoCo ignores parent-child contacts -->
+    <body name="socket_bottom" mocap="true" pos="0 0 0">
+      <geom class="collision" name="socket_contact" type="box" material="socket_contact"
+            pos="0 0 {CONTACT_TOP - 0.001}" size="0.003 0.003 0.001"/>
     </body>"""
+        # hinge = slide / lead. Written this way round (not slide = lead * hinge)
+        # because MuJoCo sizes a joint equality's softness from the two dofs'
+        # inverse weights without the coefficient: with the slide as joint1 the
+        # tiny hinge inertia made the coupling so soft that the bulb fell through it.
         equality = (
-            f'<joint name="bulb_thread" joint1="bulb_slide" joint2="bulb_hinge" '
-            f'polycoef="0 {LEAD:.8f} 0 0 0" solref="0.005 1"/>'
+            f'<joint name="bulb_thread" joint1="bulb_hinge" joint2="bulb_slide" '
+            f'polycoef="0 {1.0 / LEAD:.6f} 0 0 0" solref="0.005 1"/>'
         )
         return TaskScene(
             worldbody=socket, assets=assets, mesh_files=meshes, **_equality_fragment(equality)
@@ -202,7 +224,8 @@ class BulbInstallation(Task):
         self._ids(env)
         m, d = env.model, env.data
         socket_xy = rng.uniform(-0.04, 0.04, size=2)
-        d.mocap_pos[m.body("socket").mocapid[0]] = [*socket_xy, 0.0]
+        for body in ("socket", "socket_bottom"):
+            d.mocap_pos[m.body(body).mocapid[0]] = [*socket_xy, 0.0]
         drawn = rng.uniform(*LOOSENESS_TURNS)
         self.turns = float((options or {}).get("turns", drawn))
         if not 0.0 <= self.turns <= 2.5:
@@ -259,15 +282,6 @@ class BulbInstallation(Task):
         return BulbInstallationExpert(self, env, rng)
 
 
-def _wrap(angle: float) -> float:
-    return float((angle + np.pi) % (2 * np.pi) - np.pi)
-
-
-def _yaw(quat_wxyz: np.ndarray) -> float:
-    w, x, y, z = quat_wxyz
-    return float(np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)))
-
-
 def _tilt_correction(quat_wxyz: np.ndarray, gain: float = 1.0) -> np.ndarray:
     """World x, y rotation action that brings the gripper's z axis back to vertical."""
     z_axis = np.empty(3)
@@ -297,7 +311,7 @@ class BulbInstallationExpert(Expert):
         env, task = self.env, self.task
         tcp, glass = env.tcp_pos, task.glass_centre(env)
         # yaw is commanded on the target (mocap) orientation, which the gripper follows
-        commanded_yaw = _yaw(env.data.mocap_quat[0])
+        commanded_yaw = yaw_of(env.data.mocap_quat[0])
         yaw_goal = commanded_yaw
         grip = 1.0
         target = glass.copy()
@@ -317,7 +331,7 @@ class BulbInstallationExpert(Expert):
             pressed = task.contact_force(env) >= LIGHT_FORCE
             if not pressed:  # stop turning once the torque has pressed it home
                 yaw_goal = self.yaw_grasp - TURN_PER_GRASP
-                if _wrap(yaw_goal - commanded_yaw) >= -1e-3:
+                if wrap_angle(yaw_goal - commanded_yaw) >= -1e-3:
                     self.phase, self.timer = "release", 0
         elif self.phase == "release":
             grip = -1.0
@@ -326,9 +340,9 @@ class BulbInstallationExpert(Expert):
                 self.phase = "return"
         else:  # return: turn back with the fingers open, then grasp again
             grip, yaw_goal = -1.0, self.yaw_grasp
-            if abs(_wrap(yaw_goal - commanded_yaw)) < 1e-3:
+            if abs(wrap_angle(yaw_goal - commanded_yaw)) < 1e-3:
                 self.phase, self.timer = "close", 0
         step = move_towards(tcp, target, 0.01)
-        rz = np.clip(_wrap(yaw_goal - commanded_yaw) / 0.05, -1.0, 1.0)
+        rz = np.clip(wrap_angle(yaw_goal - commanded_yaw) / 0.05, -1.0, 1.0)
         rotation = np.array([*_tilt_correction(env.tcp_quat), rz])
         return np.concatenate([step, rotation, [grip]]).astype(np.float32)

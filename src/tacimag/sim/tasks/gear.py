@@ -1,38 +1,41 @@
 """``gear``: pick a spur gear from a stand and put it on a shaft, meshing with a fixed gear.
 
-Geometry (mm). Both gears are 10-tooth spur gears, 10 thick: a root disc of
-radius 12 and ten straight teeth 3.2 wide reaching radius 20 (pitch radius ~17).
-The moving gear (30 g) has a bore of radius 4.5 and starts lying on a stand
-(a post of radius 8, 18 tall) with a random position and yaw. The assembly
-(random position within +-40 x +-40 and random yaw within +-60 deg) is a shaft
-of radius 4 (0.5 radial clearance in the bore, 1 mm in all) standing 40 tall
-with a collar of radius 7 up to height 18 that the gear rests on, and the fixed
+Geometry (mm). Both gears are 8-tooth spur gears, 10 thick: a root disc of
+radius 12 and eight straight teeth 4 wide reaching radius 20 (pitch radius
+~17, tooth period 45 deg). The moving gear (30 g) has a bore of radius 4.5 and
+starts lying on a stand (a post of radius 8, 18 tall, at x in [-90, -50],
+y in [-40, 40]) with a random yaw. The assembly (its shaft at x in [20, 60],
+y in [-40, 40], the whole turned by a random yaw within +-60 deg) is a shaft
+of radius 4 (0.5 radial clearance in the bore, 1 mm in all) standing 40 tall,
+a collar of radius 7 up to height 18 that the gear rests on, and the fixed
 gear on its own post, 34 from the shaft (centre distance), at the same height
-(18-28). The fixed gear is turned half a tooth so that a tooth gap faces the
-shaft: the moving gear only slides down the last 10 mm if one of its teeth
-points at the fixed gear, within about +-3 deg of the 36 deg tooth period;
-otherwise its teeth land on the fixed gear's teeth.
+(18-28). The fixed gear is turned half a tooth so that a gap faces the shaft:
+the moving gear only slides down its last 10 mm if one of its teeth points at
+the fixed gear; released freely it is guided in from up to ~8 deg off, beyond
+that its teeth land on the fixed gear's teeth and it stays ~7 mm up.
 
 Collision geometry is primitives only: the moving gear is 8 boxes around the
-bore plus 10 box teeth, the fixed gear a cylinder plus 10 box teeth, the shaft,
-collar and posts cylinders. What the cameras and the gel see is an extruded
-gear mesh with chamfered edges (visual and tactile copies), so the pads feel
-the tooth tips and their edges when they squeeze the gear by its rim.
+bore plus 8 box teeth, the fixed gear a cylinder plus 8 box teeth, the shaft
+and posts cylinders; the collar and the stand touch the gear through three
+small spheres each (few contacts). What the cameras see is low-poly meshes
+(an extruded gear, 16-sided prisms); what the gel sees is the gear mesh with
+chamfered tooth tips and edges (class ``tactile``), so the pads, which squeeze
+the gear by two opposite teeth, feel a tooth tip and its edges.
 
 Success (keypoint distance, as in ManiFeel): the moving gear's centre lies
-within 3 mm of its seated pose on the shaft (centre 23 above the assembly's
-base), it is flat (tilt below 10 deg), and its teeth are in phase with the
-fixed gear's gaps (within 6 deg) -- i.e. it is on the shaft and meshing.
+within 3 mm of its seated pose on the shaft (centre 23 above the table), it is
+flat (tilt below 10 deg) and its teeth are in phase with the fixed gear's gaps
+(within 6 deg): it is on the shaft and meshing.
 
 Expert (privileged state, reacts to contact): it turns the open gripper so that
 after the final alignment its fingers will lie across the line between the
-gears, grasps the gear by its rim until both pads feel 2 N, lifts it and
-carries it over the shaft with a 1.5-2.5 mm lateral error (more than the
-clearance) and an 8-12 deg error in tooth phase. It lowers until the physics
-reports gear-shaft contact (the bore is on the shaft's top), moves onto the
-shaft axis and lowers again until its teeth touch the fixed gear's teeth,
-lifts 1.5 mm, turns the gear (rotation about world z) into phase and lowers it
-onto the collar.
+gears (clear of the fixed gear) with a tooth under each pad, grasps the gear
+until both pads feel 2 N, lifts it and carries it over the shaft with a
+1.5-2.5 mm lateral error (more than the clearance) and an 11-16 deg error in
+tooth phase. It lowers until the physics reports gear-shaft contact (the bore
+is on the shaft's top), moves onto the shaft axis and lowers again until its
+teeth touch the fixed gear's teeth, lifts 1.5 mm, turns the gear (rotation
+about world z) into phase and lowers it onto the collar.
 """
 
 from __future__ import annotations
@@ -44,11 +47,11 @@ from tacimag.sim.meshes import to_binary_stl
 from tacimag.sim.scene import TaskScene
 from tacimag.sim.tasks.base import Expert, Task, move_towards
 
-N_TEETH = 10
+N_TEETH = 8
 TOOTH_PERIOD = 2 * np.pi / N_TEETH
 ROOT_RADIUS = 0.012
 TIP_RADIUS = 0.020
-TOOTH_HALF_WIDTH = 0.0016
+TOOTH_HALF_WIDTH = 0.002
 GEAR_HALF_THICKNESS = 0.005
 GEAR_MASS = 0.03
 BORE_RADIUS = 0.0045
@@ -114,25 +117,30 @@ def contact_force_between(env, geoms_a: np.ndarray, geoms_b: np.ndarray) -> floa
 
 
 # ---------------------------------------------------------------------- meshes
-def gear_outline(chamfer: float = 0.0004) -> np.ndarray:
+def gear_outline(chamfer: float = 0.0004, arc_points: int = 4) -> np.ndarray:
     """(M, 2) counter-clockwise outline of a gear: root circle plus straight teeth.
 
     Tooth ``k`` points along angle ``k * 2 pi / N``; the tip corners are
-    chamfered by ``chamfer`` (m). The outline is star-shaped about the centre.
+    chamfered by ``chamfer`` (m, 0 for sharp corners); ``arc_points`` points
+    sample the root circle between teeth. The outline is star-shaped about the
+    centre.
     """
-    h, r_tip = TOOTH_HALF_WIDTH, TIP_RADIUS
+    h, r_tip, c = TOOTH_HALF_WIDTH, TIP_RADIUS, chamfer
     root_x = np.sqrt(ROOT_RADIUS**2 - h**2)
-    c = chamfer
-    tooth = np.array(
-        [[root_x, -h], [r_tip - c, -h], [r_tip, -h + c], [r_tip, h - c], [r_tip - c, h], [root_x, h]]
-    )
+    if c > 0:
+        tooth = np.array([
+            [root_x, -h], [r_tip - c, -h], [r_tip, -h + c],
+            [r_tip, h - c], [r_tip - c, h], [root_x, h],
+        ])
+    else:
+        tooth = np.array([[root_x, -h], [r_tip, -h], [r_tip, h], [root_x, h]])
     half_root = np.arcsin(h / ROOT_RADIUS)
     points = []
     for k in range(N_TEETH):
         a = k * TOOTH_PERIOD
         rot = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
         points.extend(tooth @ rot.T)
-        arc = np.linspace(a + half_root, a + TOOTH_PERIOD - half_root, 6)[1:-1]
+        arc = np.linspace(a + half_root, a + TOOTH_PERIOD - half_root, arc_points + 2)[1:-1]
         points.extend(ROOT_RADIUS * np.stack([np.cos(arc), np.sin(arc)], axis=1))
     return np.asarray(points)
 
@@ -148,19 +156,23 @@ def _inset(outline: np.ndarray, distance: float) -> np.ndarray:
     return outline - distance * miter
 
 
-def gear_mesh(bore_radius: float, chamfer: float = 0.0004) -> tuple[np.ndarray, np.ndarray]:
-    """Extruded gear with chamfered top and bottom edges and a bore, centred at 0.
+def gear_mesh(bore_radius: float, chamfer: float = 0.0004, arc_points: int = 4
+              ) -> tuple[np.ndarray, np.ndarray]:
+    """Extruded gear with a bore, centred at 0; with ``chamfer`` > 0 its tooth
+    tips and top and bottom edges are chamfered (the tactile copy), with 0 it is
+    a plain low-poly prism (the visual copy, cheap to render).
 
     Returns (vertices (V, 3) in metres, faces (F, 3)), outward winding.
     """
-    outline = gear_outline()
+    outline = gear_outline(chamfer, arc_points)
     m = len(outline)
     t = GEAR_HALF_THICKNESS
-    inset = _inset(outline, chamfer)
+    inset = _inset(outline, chamfer) if chamfer > 0 else outline
     angles = np.arctan2(outline[:, 1], outline[:, 0])
     bore = bore_radius * np.stack([np.cos(angles), np.sin(angles)], axis=1)
-    rings = [
-        (inset, -t), (outline, -t + chamfer), (outline, t - chamfer), (inset, t), (bore, -t), (bore, t)
+    rings = [  # outer wall bottom to top, then the bore's bottom and top
+        (inset, -t), (outline, -t + chamfer), (outline, t - chamfer), (inset, t),
+        (bore, -t), (bore, t),
     ]
     verts = np.concatenate([np.column_stack([xy, np.full(m, z)]) for xy, z in rings])
     i = np.arange(m)
@@ -170,7 +182,8 @@ def gear_mesh(bore_radius: float, chamfer: float = 0.0004) -> tuple[np.ndarray, 
         return k * m + idx
 
     faces = []
-    for a, b in ((0, 1), (1, 2), (2, 3)):  # outer wall, bottom chamfer to top chamfer
+    bands = ((0, 1), (1, 2), (2, 3)) if chamfer > 0 else ((0, 3),)
+    for a, b in bands:  # outer wall, bottom chamfer to top chamfer
         faces += [np.stack([ring(a, i), ring(a, j), ring(b, j)], 1),
                   np.stack([ring(a, i), ring(b, j), ring(b, i)], 1)]
     faces += [np.stack([ring(5, i), ring(3, i), ring(3, j)], 1),  # top cap
@@ -180,6 +193,26 @@ def gear_mesh(bore_radius: float, chamfer: float = 0.0004) -> tuple[np.ndarray, 
               np.stack([ring(4, i), ring(5, i), ring(5, j)], 1),  # bore wall
               np.stack([ring(4, i), ring(5, j), ring(4, j)], 1)]
     return verts, np.concatenate(faces)
+
+
+def prism_mesh(radius: float, half_height: float, sides: int = 16):
+    """A low-poly closed cylinder centred at 0 (cheaper to render than MuJoCo's
+    cylinder primitive, which the software renderer draws with many slices)."""
+    a = np.arange(sides) * 2 * np.pi / sides
+    ring = radius * np.stack([np.cos(a), np.sin(a)], axis=1)
+    verts = np.concatenate([
+        np.column_stack([ring, np.full(sides, -half_height)]),
+        np.column_stack([ring, np.full(sides, half_height)]),
+        [[0.0, 0.0, -half_height], [0.0, 0.0, half_height]],
+    ])
+    i = np.arange(sides)
+    j = (i + 1) % sides
+    n = sides
+    faces = np.concatenate([
+        np.stack([i, j, n + j], 1), np.stack([i, n + j, n + i], 1),
+        np.stack([np.full(n, 2 * n), j, i], 1), np.stack([np.full(n, 2 * n + 1), n + i, n + j], 1),
+    ])
+    return verts, faces
 
 
 # ---------------------------------------------------------------------- MJCF
@@ -232,12 +265,25 @@ class GearAssembly(Task):
 
     def scene(self) -> TaskScene:
         meshes = {
-            "gear_moving.stl": to_binary_stl(*gear_mesh(BORE_RADIUS)),
-            "gear_fixed.stl": to_binary_stl(*gear_mesh(0.0025)),
+            "gear_moving.stl": to_binary_stl(*gear_mesh(BORE_RADIUS, chamfer=0.0, arc_points=2)),
+            "gear_moving_tactile.stl": to_binary_stl(*gear_mesh(BORE_RADIUS)),
+            "gear_fixed.stl": to_binary_stl(*gear_mesh(0.0025, chamfer=0.0, arc_points=2)),
+            "gear_fixed_tactile.stl": to_binary_stl(*gear_mesh(0.0025)),
+            "prism.stl": to_binary_stl(*prism_mesh(1.0, 1.0)),
         }
-        assets = """
+        t = GEAR_HALF_THICKNESS
+        # cylinders drawn as 16-sided prisms: (name, radius, half height)
+        prisms = [("shaft", SHAFT_RADIUS, SHAFT_TOP / 2), ("collar", COLLAR_RADIUS, SEAT_Z / 2),
+                  ("stand", STAND_RADIUS, STAND_HEIGHT / 2)]
+        prism_assets = "".join(
+            f'<mesh name="{n}_prism" file="prism.stl" scale="{r} {r} {h}"/>' for n, r, h in prisms
+        )
+        assets = f"""
     <mesh name="gear_moving" file="gear_moving.stl"/>
+    <mesh name="gear_moving_tactile" file="gear_moving_tactile.stl"/>
     <mesh name="gear_fixed" file="gear_fixed.stl"/>
+    <mesh name="gear_fixed_tactile" file="gear_fixed_tactile.stl"/>
+    {prism_assets}
     <material name="gear_moving" rgba="0.85 0.6 0.15 1" specular="0.4" shininess="0.5"/>
     <material name="gear_fixed" rgba="0.35 0.45 0.6 1" specular="0.3"/>
     <material name="steel" rgba="0.7 0.7 0.72 1" specular="0.5"/>
@@ -246,7 +292,6 @@ class GearAssembly(Task):
         r2 = 0.016**2 + BORE_RADIUS**2
         iz = GEAR_MASS * r2 / 2
         ix = GEAR_MASS * (3 * r2 + (2 * GEAR_HALF_THICKNESS) ** 2) / 12
-        t = GEAR_HALF_THICKNESS
         gear = f"""
     <body name="gear" pos="0 0 {STAND_HEIGHT + t}">
       <freejoint name="gear"/>
@@ -255,12 +300,12 @@ class GearAssembly(Task):
       {_teeth("gear", "collision")}
       <geom class="visual" name="gear_visual" type="mesh" mesh="gear_moving"
             material="gear_moving"/>
-      <geom class="tactile" name="gear_tactile" type="mesh" mesh="gear_moving"/>
+      <geom class="tactile" name="gear_tactile" type="mesh" mesh="gear_moving_tactile"/>
     </body>"""
         stand = f"""
     <body name="gear_stand" mocap="true" pos="-0.06 0 0">
-      <geom class="visual" name="gear_stand" type="cylinder" material="stand"
-            pos="0 0 {STAND_HEIGHT / 2}" size="{STAND_RADIUS} {STAND_HEIGHT / 2}"/>
+      <geom class="visual" name="gear_stand" type="mesh" mesh="stand_prism" material="stand"
+            pos="0 0 {STAND_HEIGHT / 2}"/>
       {_tripod("stand", STAND_HEIGHT)}
     </body>"""
         # the fixed gear is turned half a tooth so that a gap faces the shaft (-x)
@@ -269,19 +314,25 @@ class GearAssembly(Task):
         cd = CENTRE_DISTANCE
         assembly = f"""
     <body name="gear_base" mocap="true" pos="0.04 0 0">
-      <geom class="solid" name="shaft" type="cylinder" material="steel"
+      <geom class="collision" name="shaft" type="cylinder"
             pos="0 0 {SHAFT_TOP / 2}" size="{SHAFT_RADIUS} {SHAFT_TOP / 2}"/>
-      <geom class="visual" name="collar" type="cylinder" material="steel"
-            pos="0 0 {SEAT_Z / 2}" size="{COLLAR_RADIUS} {SEAT_Z / 2}"/>
+      <geom class="visual" name="shaft_visual" type="mesh" mesh="shaft_prism" material="steel"
+            pos="0 0 {SHAFT_TOP / 2}"/>
+      <geom class="tactile" name="shaft_tactile" type="mesh" mesh="shaft_prism"
+            pos="0 0 {SHAFT_TOP / 2}"/>
+      <geom class="visual" name="collar" type="mesh" mesh="collar_prism" material="steel"
+            pos="0 0 {SEAT_Z / 2}"/>
       {_tripod("collar", SEAT_Z)}
-      <geom class="solid" name="fixed_post" type="cylinder" material="steel"
+      <geom class="collision" name="fixed_post" type="cylinder"
             pos="{cd} 0 {SEAT_Z / 2}" size="{COLLAR_RADIUS} {SEAT_Z / 2}"/>
+      <geom class="visual" name="fixed_post_visual" type="mesh" mesh="collar_prism"
+            material="steel" pos="{cd} 0 {SEAT_Z / 2}"/>
       <geom class="collision" name="fixed_root" type="cylinder"
             pos="{cd} 0 {cz}" size="{ROOT_RADIUS} {t}"/>
       {_teeth("fixed", "collision", fixed_yaw, (cd, 0.0), cz)}
       <geom class="visual" name="fixed_visual" type="mesh" mesh="gear_fixed"
             material="gear_fixed" pos="{cd} 0 {cz}" euler="0 0 {fixed_yaw:.6f}"/>
-      <geom class="tactile" name="fixed_tactile" type="mesh" mesh="gear_fixed"
+      <geom class="tactile" name="fixed_tactile" type="mesh" mesh="gear_fixed_tactile"
             pos="{cd} 0 {cz}" euler="0 0 {fixed_yaw:.6f}"/>
     </body>"""
         return TaskScene(worldbody=gear + stand + assembly, assets=assets, mesh_files=meshes)
@@ -364,7 +415,7 @@ class GearAssemblyExpert(Expert):
         self.task, self.env = task, env
         angle = rng.uniform(0.0, 2 * np.pi)
         self.xy_error = rng.uniform(0.0015, 0.0025) * np.array([np.cos(angle), np.sin(angle)])
-        self.phase_error = float(rng.choice([-1.0, 1.0]) * np.deg2rad(rng.uniform(8.0, 12.0)))
+        self.phase_error = float(rng.choice([-1.0, 1.0]) * np.deg2rad(rng.uniform(11.0, 16.0)))
         # grasp yaw: after turning the gear into phase the fingers lie across the
         # line between the gears (gripper x axis along it), clear of the fixed gear
         self.grasp_yaw = task.assembly_yaw - task.phase_error(env)

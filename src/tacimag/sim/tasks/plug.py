@@ -5,9 +5,9 @@ thickness, i.e. the fingers' squeeze direction, z up, origin at the grasp
 centre = TCP):
 
 * Plug (41 g), after the Europlug: a body 34 x 13 x 25 mm (z from +6 to -19)
-  whose faces carry a 3 x 4 grid of grip dots (0.35 mm high, 1.6 mm across, as
-  tactile geometry only: the collision body is a plain box), a cable sleeve on
-  top, and two round pins, 4.0 mm across with rounded tips, 19 mm apart and
+  whose faces carry a 3 x 4 grid of grip dots (0.35 mm high, 1.5 mm across, as
+  tactile geometry only: the collision body is a plain box), and two round
+  pins, 4.0 mm across with flat ends (collision cylinders), 19 mm apart and
   19 mm long (tips at z = -38). The pins lie outside the pads' 14.2 mm field of
   view: the sensor sees the body it holds, and a pin touching the socket shows
   as a change of the force and shear on the pad.
@@ -18,6 +18,11 @@ centre = TCP):
   symmetric under a half turn, so either way round fits); the gripper starts
   40-70 mm above it, up to 30 mm off laterally, upright with yaw 0, holding the
   plug.
+
+As in ``usb``, the socket's contacts are stiff (solref 4 ms, with priority),
+so that the solver's penetration stays far below the clearance; the pins are
+flat-ended because rounded (capsule) tips let a 1 mm misalignment slide in.
+0.8 mm off the axis, or 3.4 degrees off in yaw, the pins do not go in.
 
 Seated, the body rests on the socket with the pins 19 mm deep (tips 1 mm above
 the holes' floor) and the fingers 4 mm above the socket.
@@ -38,12 +43,14 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
+from tacimag.sim.meshes import to_binary_stl
 from tacimag.sim.scene import TaskScene
 from tacimag.sim.tasks.base import Expert, Task
 from tacimag.sim.tasks.usb import (
     InsertionExpert,
     body_contact_force,
     box_geom,
+    box_mesh,
     quat_yaw,
     yaw_quat,
 )
@@ -54,7 +61,7 @@ BODY_HALF_Y = 0.0065  # the grip dots stand DOT_HEIGHT proud of this
 BODY_TOP = 0.006
 BODY_BOTTOM = -0.019
 DOT_HEIGHT = 0.00035
-DOT_RADIUS = 0.0010  # sphere radius; the dot is a cap 1.6 mm across
+DOT_RADIUS = 0.0010  # of the dot's sphere; the dot, a cap, is 1.5 mm across
 DOT_XS = (-0.0042, 0.0, 0.0042)
 DOT_ZS = (0.0025, -0.001, -0.0045, -0.008)
 PIN_RADIUS = 0.002
@@ -78,6 +85,56 @@ KEYPOINT_TARGETS = np.array([[X_PIN, 0.0, SEATED_TIP_Z], [-X_PIN, 0.0, SEATED_TI
 SUCCESS_DISTANCE = 0.005
 
 
+def _cylinder(centre: np.ndarray, radius: float, length: float, sides: int = 24):
+    """A z-aligned cylinder as (vertices, faces), outward winding."""
+    angle = 2 * np.pi * np.arange(sides) / sides
+    ring = np.stack([radius * np.cos(angle), radius * np.sin(angle), np.zeros(sides)], 1)
+    vertices = np.concatenate([ring - [0, 0, length / 2], ring + [0, 0, length / 2],
+                               [[0, 0, -length / 2], [0, 0, length / 2]]]) + centre
+    i, j = np.arange(sides), (np.arange(sides) + 1) % sides
+    bottom, top = 2 * sides, 2 * sides + 1
+    faces = np.concatenate([
+        np.stack([i, j, j + sides], 1), np.stack([i, j + sides, i + sides], 1),
+        np.stack([np.full(sides, bottom), j, i], 1),
+        np.stack([np.full(sides, top), i + sides, j + sides], 1),
+    ])
+    return vertices, faces
+
+
+def _cap(centre: np.ndarray, normal_y: float, radius: float, height: float,
+         rings: int = 4, sides: int = 16):
+    """A spherical cap (a grip dot) of ``radius`` and ``height`` standing on a face
+    whose outward normal is ``normal_y`` (+1 or -1) times y, its base centred at
+    ``centre``; closed by its base. Returns (vertices, faces), outward winding."""
+    theta_max = np.arccos(1.0 - height / radius)
+    theta = theta_max * np.arange(rings + 1)[::-1] / rings  # base ring first, apex last
+    angle = 2 * np.pi * np.arange(sides) / sides
+    sin_t, cos_t = np.sin(theta)[:, None], np.cos(theta)[:, None]
+    y = np.broadcast_to(radius * (cos_t - 1.0) + height, (rings + 1, sides))  # y is up here
+    rings_xyz = np.stack([radius * sin_t * np.cos(angle), y, radius * sin_t * np.sin(angle)], -1)
+    vertices = np.concatenate([rings_xyz[:-1].reshape(-1, 3), [[0, height, 0], [0, 0, 0]]])
+    apex, base = rings * sides, rings * sides + 1
+    i, j = np.arange(sides), (np.arange(sides) + 1) % sides
+    faces = [np.stack([np.full(sides, base), i, j], 1)]
+    for r in range(rings - 1):
+        a, b = r * sides, (r + 1) * sides
+        faces += [np.stack([a + i, b + i, a + j], 1), np.stack([a + j, b + i, b + j], 1)]
+    a = (rings - 1) * sides
+    faces.append(np.stack([a + i, np.full(sides, apex), a + j], 1))
+    faces = np.concatenate(faces)
+    if normal_y < 0:  # mirror onto the -y face, keeping the winding outward
+        vertices = vertices * [1, -1, 1]
+        faces = faces[:, ::-1]
+    return vertices + centre, faces
+
+
+def _merged_stl(parts) -> bytes:
+    """One binary STL of several (vertices, faces) meshes."""
+    offsets = np.cumsum([0] + [len(v) for v, _ in parts[:-1]])
+    return to_binary_stl(np.concatenate([v for v, _ in parts]),
+                         np.concatenate([f + o for (_, f), o in zip(parts, offsets)]))
+
+
 class PlugInsertion(Task):
     name = "plug"
     camera = "wrist"
@@ -85,51 +142,46 @@ class PlugInsertion(Task):
     max_episode_steps = 120
 
     def scene(self) -> TaskScene:
-        assets = """
+        plug, plug_meshes = self._plug_mjcf()
+        socket, socket_meshes = self._socket_mjcf()
+        meshes = {**plug_meshes, **socket_meshes}
+        assets = "".join(f'\n    <mesh name="{name[:-4]}" file="{name}"/>' for name in meshes)
+        assets += """
     <material name="plug_body" rgba="0.15 0.15 0.16 1"/>
     <material name="plug_pin" rgba="0.8 0.72 0.45 1" specular="0.8" shininess="0.6"/>
-    <material name="plug_sleeve" rgba="0.1 0.1 0.1 1"/>
     <material name="socket" rgba="0.93 0.92 0.88 1"/>"""
-        return TaskScene(worldbody=self._plug_mjcf() + self._socket_mjcf(), assets=assets)
+        return TaskScene(worldbody=plug + socket, assets=assets, mesh_files=meshes)
 
     @staticmethod
-    def _plug_mjcf() -> str:
+    def _plug_mjcf() -> tuple[str, dict[str, bytes]]:
         bz, bc = (BODY_TOP - BODY_BOTTOM) / 2, (BODY_TOP + BODY_BOTTOM) / 2
+        top = BODY_BOTTOM + 0.002  # the pins start inside the body
         geoms = [
             box_geom("plug_body", "solid", (0, 0, bc), (BODY_HALF_X, BODY_HALF_Y + DOT_HEIGHT, bz),
-                 f'material="plug_body" mass="{BODY_MASS}" friction="0.6 0.02 0.001"'),
-            f'<geom class="visual" type="cylinder" pos="0 0 {BODY_TOP + 0.006:.4f}" '
-            'size="0.0035 0.006" material="plug_sleeve"/>',
+                     f'material="plug_body" mass="{BODY_MASS}" friction="0.6 0.02 0.001"'),
+            *(f'<geom name="plug_pin{i}" class="collision" type="cylinder" size="{PIN_RADIUS}" '
+              f'fromto="{x} 0 {top:.4f} {x} 0 {TIP_Z:.4f}" mass="{PIN_MASS}"/>'
+              for i, x in enumerate((X_PIN, -X_PIN))),
+            '<geom class="visual" type="mesh" mesh="plug_pins" material="plug_pin"/>',
+            # what the gel feels: the body's core and its grip dots (the pins lie
+            # outside the pads' field of view)
             box_geom("plug_tactile_body", "tactile", (0, 0, bc), (BODY_HALF_X, BODY_HALF_Y, bz)),
+            '<geom name="plug_tactile_dots" class="tactile" type="mesh" mesh="plug_dots"/>',
         ]
-        top = BODY_BOTTOM + 0.002  # the pins start inside the body
-        for i, x in enumerate((X_PIN, -X_PIN)):
-            geoms.append(
-                f'<geom name="plug_pin{i}" class="solid" type="cylinder" size="{PIN_RADIUS}" '
-                f'fromto="{x} 0 {top:.4f} {x} 0 {TIP_Z:.4f}" '
-                f'material="plug_pin" mass="{PIN_MASS}"/>'
-            )
-            geoms.append(
-                f'<geom class="tactile" type="cylinder" size="{PIN_RADIUS}" '
-                f'fromto="{x} 0 {top:.4f} {x} 0 {TIP_Z:.4f}"/>'
-            )
-        centre_offset = BODY_HALF_Y + DOT_HEIGHT - DOT_RADIUS  # sphere centre, inside the face
-        for side, s in (("l", 1.0), ("r", -1.0)):
-            for j, z in enumerate(DOT_ZS):
-                for k, x in enumerate(DOT_XS):
-                    geoms.append(
-                        f'<geom name="plug_dot_{side}{j}{k}" class="tactile" type="sphere" '
-                        f'size="{DOT_RADIUS}" pos="{x} {s * centre_offset:.5f} {z}"/>'
-                    )
+        pins = [_cylinder(np.array([x, 0.0, (top + TIP_Z) / 2]), PIN_RADIUS, top - TIP_Z)
+                for x in (X_PIN, -X_PIN)]
+        dots = [_cap(np.array([x, s * BODY_HALF_Y, z]), s, DOT_RADIUS, DOT_HEIGHT)
+                for s in (1.0, -1.0) for z in DOT_ZS for x in DOT_XS]
+        meshes = {"plug_pins.stl": _merged_stl(pins), "plug_dots.stl": _merged_stl(dots)}
         body = "\n      ".join(geoms)
         return f"""
     <body name="plug" pos="0 0 0.3">
       <freejoint name="plug"/>
       {body}
-    </body>"""
+    </body>""", meshes
 
     @staticmethod
-    def _socket_mjcf() -> str:
+    def _socket_mjcf() -> tuple[str, dict[str, bytes]]:
         h, w, x, z = HOLE_HALF, SOCKET_WALL, X_PIN, SOCKET_HEIGHT / 2
         out_x = x + h + w
         blocks = [
@@ -140,17 +192,15 @@ class PlugInsertion(Task):
             ((-x - h - w / 2, 0, z), (w / 2, h, z)),
         ]
         geoms = [
-            box_geom(f"socket_wall{i}", "solid", pos, half, f'material="socket" {SOCKET_CONTACT}')
-            for i, (pos, half) in enumerate(blocks)
+            *(box_geom(f"socket_wall{i}", "collision", pos, half, SOCKET_CONTACT)
+              for i, (pos, half) in enumerate(blocks)),
+            '<geom class="visual" type="mesh" mesh="socket" material="socket"/>',
         ]
-        for s in (1.0, -1.0):  # dark hole floors (looks only)
-            geoms.append(box_geom("", "visual", (s * x, 0, 0.0001), (h, h, 0.0001),
-                              'rgba="0.05 0.05 0.05 1"'))
         body = "\n      ".join(geoms)
         return f"""
     <body name="socket" mocap="true" pos="0 0 0">
       {body}
-    </body>"""
+    </body>""", {"socket.stl": box_mesh(blocks)}
 
     # ------------------------------------------------------------ episode
     def reset(self, env, rng: np.random.Generator, options: dict | None = None) -> None:
@@ -191,7 +241,8 @@ class PlugInsertion(Task):
 
     def keypoint_distance(self, env) -> float:
         points, targets = self.keypoints(env), self.keypoint_targets(env)
-        return float(min(np.linalg.norm(points - t, axis=1).mean() for t in (targets, targets[::-1])))
+        return float(min(np.linalg.norm(points - t, axis=1).mean()
+                         for t in (targets, targets[::-1])))
 
     def success(self, env) -> bool:
         return self.keypoint_distance(env) < SUCCESS_DISTANCE

@@ -18,6 +18,11 @@ i.e. the fingers' squeeze direction, z up, origin at the grasp centre = TCP):
   +-60 degrees; the gripper starts 40-70 mm above it, up to 30 mm off laterally,
   upright with yaw 0, holding the plug.
 
+The port's contacts are stiff (solref 4 ms, with priority over the plug's), so
+that the solver's penetration (about 0.03 mm) stays far below the clearance:
+with the default soft contacts the box edges acted as 1.5 mm chamfers. 0.8 mm
+off the axis, or 3.4 degrees off in yaw, the shell does not go in.
+
 Seated, the grip rests on the port's walls with the shell 12 mm deep (tip 1 mm
 above the port's floor) and the fingers 3 mm above the port.
 
@@ -37,6 +42,7 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
+from tacimag.sim.meshes import to_binary_stl
 from tacimag.sim.scene import TaskScene
 from tacimag.sim.tasks.base import Expert, Task
 
@@ -54,7 +60,7 @@ RIB_HEIGHT = 0.0003
 RIB_HALF_WIDTH = 0.0004
 RIB_PITCH = 0.0025
 RIB_ZS = tuple(GRIP_TOP - 0.0015 - RIB_PITCH * k for k in range(6))
-PLUG_MASS = 0.015
+GRIP_MASS = 0.011  # kg; the shell's boxes add 4 g
 # port, metres (port frame: origin on the table at the opening's axis)
 PORT_HALF_X = 0.00625
 PORT_HALF_Y = 0.0025
@@ -128,6 +134,22 @@ def box_geom(name: str, cls: str, pos, half, extra: str = "") -> str:
     s = " ".join(f"{v:.6f}" for v in half)
     label = f'name="{name}" ' if name else ""
     return f'<geom {label}class="{cls}" type="box" pos="{p}" size="{s}" {extra}/>'
+
+
+_BOX_CORNERS = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float)
+_BOX_FACES = np.array([[0, 1, 3], [0, 3, 2], [4, 6, 7], [4, 7, 5], [0, 4, 5], [0, 5, 1],
+                       [2, 3, 7], [2, 7, 6], [0, 2, 6], [0, 6, 4], [1, 5, 7], [1, 7, 3]])
+
+
+def box_mesh(boxes) -> bytes:
+    """Binary STL of a set of axis-aligned boxes ``[(centre, half_sizes), ...]``.
+
+    One mesh geom renders in one draw call where separate box geoms take one
+    each: the task's looks and tactile details cost less rendering time.
+    """
+    vertices = [np.asarray(pos) + _BOX_CORNERS * np.asarray(half) for pos, half in boxes]
+    faces = [_BOX_FACES + 8 * i for i in range(len(boxes))]
+    return to_binary_stl(np.concatenate(vertices), np.concatenate(faces))
 
 
 class InsertionExpert(Expert):
@@ -210,62 +232,59 @@ class UsbInsertion(Task):
     name = "usb"
     camera = "wrist"
     uses_gripper = False
-    max_episode_steps = 150
+    max_episode_steps = 120
 
     def scene(self) -> TaskScene:
-        plug = self._plug_mjcf()
-        port = self._port_mjcf()
-        assets = """
+        plug, plug_meshes = self._plug_mjcf()
+        port, port_meshes = self._port_mjcf()
+        meshes = {**plug_meshes, **port_meshes}
+        assets = "".join(f'\n    <mesh name="{name[:-4]}" file="{name}"/>' for name in meshes)
+        assets += """
     <material name="usb_grip" rgba="0.12 0.12 0.13 1"/>
     <material name="usb_metal" rgba="0.78 0.78 0.8 1" specular="0.8" shininess="0.6"/>
     <material name="usb_housing" rgba="0.28 0.3 0.34 1"/>
-    <material name="usb_tongue" rgba="0.1 0.35 0.85 1"/>
-    <material name="usb_insert" rgba="0.92 0.92 0.9 1"/>"""
-        return TaskScene(worldbody=plug + port, assets=assets)
+    <material name="usb_tongue" rgba="0.1 0.35 0.85 1"/>"""
+        return TaskScene(worldbody=plug + port, assets=assets, mesh_files=meshes)
 
     @staticmethod
-    def _plug_mjcf() -> str:
+    def _plug_mjcf() -> tuple[str, dict[str, bytes]]:
         gx, gy = GRIP_HALF_X, GRIP_HALF_Y + RIB_HEIGHT
         gz, gc = (GRIP_TOP - GRIP_BOTTOM) / 2, (GRIP_TOP + GRIP_BOTTOM) / 2
         sx, sy, t = SHELL_HALF_X, SHELL_HALF_Y, SHELL_WALL
         sz, sc = SHELL_LENGTH / 2, GRIP_BOTTOM - SHELL_LENGTH / 2
-        geoms = [
-            box_geom("plug_grip", "solid", (0, 0, gc), (gx, gy, gz),
-                 'material="usb_grip" mass="0.011" friction="0.6 0.02 0.001"'),
+        shell = [
             # the -y half of the shell with the contact insert, solid
-            box_geom("plug_shell_low", "solid", (0, -sy / 2, sc), (sx, sy / 2, sz),
-                 'material="usb_metal" mass="0.003"'),
-            box_geom("plug_shell_top", "solid", (0, sy - t / 2, sc), (sx - t, t / 2, sz),
-                 'material="usb_metal" mass="0.0005"'),
-            box_geom("plug_shell_side0", "solid", (sx - t / 2, sy / 2, sc), (t / 2, sy / 2, sz),
-                 'material="usb_metal" mass="0.00025"'),
-            box_geom("plug_shell_side1", "solid", (-sx + t / 2, sy / 2, sc), (t / 2, sy / 2, sz),
-                 'material="usb_metal" mass="0.00025"'),
-            # the white insert face seen in the slot's floor (looks only)
-            box_geom("", "visual", (0, -0.00005, sc), (sx - t, 0.00005, sz - 0.0002),
-                 'material="usb_insert"'),
-            f'<geom class="visual" type="cylinder" pos="0 0 {GRIP_TOP + 0.006:.4f}" size="0.0025 0.006" '
-            'material="usb_grip"/>',
-            # what the gel feels: the grip's core plus its ribs
-            box_geom("plug_tactile_grip", "tactile", (0, 0, gc), (gx, GRIP_HALF_Y, gz)),
-            box_geom("plug_tactile_shell", "tactile", (0, 0, sc), (sx, sy, sz)),
+            ("low", (0, -sy / 2, sc), (sx, sy / 2, sz), 0.003),
+            ("top", (0, sy - t / 2, sc), (sx - t, t / 2, sz), 0.0005),
+            ("side0", (sx - t / 2, sy / 2, sc), (t / 2, sy / 2, sz), 0.00025),
+            ("side1", (-sx + t / 2, sy / 2, sc), (t / 2, sy / 2, sz), 0.00025),
         ]
-        for k, z in enumerate(RIB_ZS):
-            for side, s in (("l", 1.0), ("r", -1.0)):
-                geoms.append(box_geom(
-                    f"plug_rib_{side}{k}", "tactile",
-                    (0, s * (GRIP_HALF_Y + RIB_HEIGHT / 2), z),
-                    (gx - 0.0005, RIB_HEIGHT / 2, RIB_HALF_WIDTH),
-                ))
+        ribs = [((0, s * (GRIP_HALF_Y + RIB_HEIGHT / 2), z), (gx - 0.0005, RIB_HEIGHT / 2,
+                 RIB_HALF_WIDTH)) for z in RIB_ZS for s in (1.0, -1.0)]
+        geoms = [
+            # the grip collides and is seen; the shell's boxes collide, one mesh is seen
+            box_geom("plug_grip", "solid", (0, 0, gc), (gx, gy, gz),
+                     f'material="usb_grip" mass="{GRIP_MASS}" friction="0.6 0.02 0.001"'),
+            *(box_geom(f"plug_shell_{n}", "collision", pos, half, f'mass="{mass}"')
+              for n, pos, half, mass in shell),
+            '<geom class="visual" type="mesh" mesh="usb_shell" material="usb_metal"/>',
+            # what the gel feels: the grip's core and its ribs
+            box_geom("plug_tactile_grip", "tactile", (0, 0, gc), (gx, GRIP_HALF_Y, gz)),
+            '<geom name="plug_tactile_ribs" class="tactile" type="mesh" mesh="usb_ribs"/>',
+        ]
+        meshes = {
+            "usb_shell.stl": box_mesh([(pos, half) for _, pos, half, _ in shell]),
+            "usb_ribs.stl": box_mesh(ribs),
+        }
         body = "\n      ".join(geoms)
         return f"""
     <body name="plug" pos="0 0 0.3">
       <freejoint name="plug"/>
       {body}
-    </body>"""
+    </body>""", meshes
 
     @staticmethod
-    def _port_mjcf() -> str:
+    def _port_mjcf() -> tuple[str, dict[str, bytes]]:
         a, b, w, h = PORT_HALF_X, PORT_HALF_Y, PORT_WALL, PORT_DEPTH
         walls = [
             ((a + w / 2, 0, h / 2), (w / 2, b + w, h / 2)),
@@ -273,28 +292,30 @@ class UsbInsertion(Task):
             ((0, b + w / 2, h / 2), (a, w / 2, h / 2)),
             ((0, -b - w / 2, h / 2), (a, w / 2, h / 2)),
         ]
-        geoms = [
-            box_geom(f"port_wall{i}", "solid", pos, half, f'material="usb_housing" {PORT_CONTACT}')
-            for i, (pos, half) in enumerate(walls)
-        ]
         ty0, ty1 = TONGUE_Y
-        geoms.append(box_geom(
-            "port_tongue", "solid", (0, (ty0 + ty1) / 2, TONGUE_HEIGHT / 2),
-            (TONGUE_HALF_X, (ty1 - ty0) / 2, TONGUE_HEIGHT / 2),
-            f'material="usb_tongue" {PORT_CONTACT}'))
-        # a metal frame around the opening and a dark floor (looks only)
+        geoms = [
+            *(box_geom(f"port_wall{i}", "collision", pos, half, PORT_CONTACT)
+              for i, (pos, half) in enumerate(walls)),
+            box_geom("port_tongue", "solid", (0, (ty0 + ty1) / 2, TONGUE_HEIGHT / 2),
+                     (TONGUE_HALF_X, (ty1 - ty0) / 2, TONGUE_HEIGHT / 2),
+                     f'material="usb_tongue" {PORT_CONTACT}'),
+            '<geom class="visual" type="mesh" mesh="usb_housing" material="usb_housing"/>',
+            '<geom class="visual" type="mesh" mesh="usb_frame" material="usb_metal"/>',
+        ]
+        # seen: the walls with a floor, and a metal frame around the opening
         r, z = 0.0006, h + 0.00005
-        for pos, half in [((a + r, 0, z), (r, b + 2 * r, 0.00005)),
-                          ((-a - r, 0, z), (r, b + 2 * r, 0.00005)),
-                          ((0, b + r, z), (a, r, 0.00005)),
-                          ((0, -b - r, z), (a, r, 0.00005))]:
-            geoms.append(box_geom("", "visual", pos, half, 'material="usb_metal"'))
-        geoms.append(box_geom("", "visual", (0, 0, 0.0001), (a, b, 0.0001), 'rgba="0.05 0.05 0.05 1"'))
+        frame = [((a + r, 0, z), (r, b + 2 * r, 0.00005)),
+                 ((-a - r, 0, z), (r, b + 2 * r, 0.00005)),
+                 ((0, b + r, z), (a, r, 0.00005)), ((0, -b - r, z), (a, r, 0.00005))]
+        meshes = {
+            "usb_housing.stl": box_mesh([*walls, ((0, 0, 0.0001), (a, b, 0.0001))]),
+            "usb_frame.stl": box_mesh(frame),
+        }
         body = "\n      ".join(geoms)
         return f"""
     <body name="port" mocap="true" pos="0 0 0">
       {body}
-    </body>"""
+    </body>""", meshes
 
     # ------------------------------------------------------------ episode
     def reset(self, env, rng: np.random.Generator, options: dict | None = None) -> None:
@@ -334,7 +355,8 @@ class UsbInsertion(Task):
         return pos + KEYPOINT_TARGETS @ rot.T
 
     def keypoint_distance(self, env) -> float:
-        return float(np.linalg.norm(self.keypoints(env) - self.keypoint_targets(env), axis=1).mean())
+        distances = np.linalg.norm(self.keypoints(env) - self.keypoint_targets(env), axis=1)
+        return float(distances.mean())
 
     def success(self, env) -> bool:
         return self.keypoint_distance(env) < SUCCESS_DISTANCE

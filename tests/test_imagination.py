@@ -1,0 +1,196 @@
+"""Stage 1: the imagination model's API, training, checkpoints and refusals."""
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+import torch
+
+from tacimag.cli import main
+from tacimag.data import EpisodeStore
+from tacimag.imagination.config import ImaginationConfig
+from tacimag.imagination.pretrained import load_pretrained
+from tacimag.imagination.train import train_imagination
+from tacimag.models.checkpoint import CheckpointError
+
+CAM = 32
+
+
+def synthetic_store(path, n_episodes=4, length=6, seed=0):
+    """Tactile that is a function of the state: a force blob whose column follows ee_pos[0]."""
+    rng = np.random.default_rng(seed)
+    store = EpisodeStore.create(path, {"task": "synthetic", "action_dim": 6, "camera": "wrist",
+                                       "sensor": {"calibration": "gelsight"}})
+    from tacimag.sensors import shade_height_map
+
+    for _ in range(n_episodes):
+        x = rng.uniform(-1, 1, length).astype(np.float32)
+        ee_pos = np.stack([x, np.zeros_like(x), np.zeros_like(x)], 1).astype(np.float32)
+        ee_quat = np.tile(np.array([1, 0, 0, 0], np.float32), (length, 1))
+        ff = np.zeros((length, 10, 14, 3), np.float32)
+        rgb = np.zeros((length, 30, 40, 3), np.uint8)
+        cols = np.clip(((x + 1) / 2 * 13).round().astype(int), 0, 13)
+        yy, xx = np.mgrid[0:30, 0:40]
+        for t, c in enumerate(cols):
+            ff[t, 3:7, c, 0] = 1.0
+            ff[t, 3:7, c, 1] = 0.3 * x[t]
+            height = -0.5 * np.exp(-((xx - (c + 0.5) * 40 / 14) ** 2 + (yy - 15) ** 2) / 20.0)
+            rgb[t] = shade_height_map(height)
+        images = rng.integers(0, 255, (length, CAM, CAM, 3), dtype=np.uint8)
+        store.add_episode({"rgb_wrist": images, "ee_pos": ee_pos, "ee_quat": ee_quat,
+                           "gripper": np.zeros((length, 1), np.float32), "tactile_ff": ff,
+                           "tactile_rgb": rgb, "action": np.zeros((length, 6), np.float32)})
+    return store
+
+
+def tiny_config(modality="tacff", **kw):
+    base = dict(block_channels=(16, 32), steps=20, batch_size=8, val_every=10,
+                checkpoint_every=10, warmup_steps=2, tacrgb_size=(16, 20), tacrgb_unshuffle=2,
+                lr=1e-3)
+    base.update(kw)
+    return ImaginationConfig.quick(modality, **base)
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    path = tmp_path_factory.mktemp("imag") / "syn.zarr"
+    synthetic_store(str(path))
+    return str(path)
+
+
+@pytest.fixture(scope="module")
+def trained(data, tmp_path_factory):
+    out = {}
+    for modality in ("tacff", "tacrgb"):
+        folder = tmp_path_factory.mktemp(f"run-{modality}")
+        out[modality] = str(train_imagination(data, str(folder / "m"), tiny_config(modality),
+                                              progress=False))
+    return out
+
+
+def obs_batch(store, n=3):
+    ep = store.episode(0)
+    return {k: ep[k][:n] for k in ("rgb_wrist", "ee_pos", "ee_quat")}
+
+
+@pytest.mark.parametrize("modality, shape, dtype", [("tacff", (3, 10, 14, 3), np.float32),
+                                                    ("tacrgb", (3, 30, 40, 3), np.uint8)])
+def test_imagine_has_the_dataset_shape_dtype_and_units(trained, data, modality, shape, dtype):
+    model = load_pretrained(trained[modality])
+    out = model.imagine(obs_batch(EpisodeStore.open(data)))
+    assert out.shape == shape and out.dtype == dtype
+    if modality == "tacff":
+        # newtons, not normalised units: the scale of the training data (1 N peaks)
+        assert np.abs(out).max() < 20.0
+
+
+def test_imagine_is_deterministic_for_a_generator(trained, data):
+    model = load_pretrained(trained["tacff"])
+    obs = obs_batch(EpisodeStore.open(data))
+    a = model.imagine(obs, generator=torch.Generator().manual_seed(3))
+    b = model.imagine(obs, generator=torch.Generator().manual_seed(3))
+    c = model.imagine(obs, generator=torch.Generator().manual_seed(4))
+    np.testing.assert_array_equal(a, b)
+    assert not np.array_equal(a, c)
+
+
+def test_checkpoint_round_trip_gives_identical_outputs(trained, data, tmp_path):
+    copy = tmp_path / "copy"
+    shutil.copytree(trained["tacrgb"], copy)
+    obs = obs_batch(EpisodeStore.open(data))
+    a = load_pretrained(trained["tacrgb"]).imagine(obs, generator=torch.Generator().manual_seed(0))
+    b = load_pretrained(copy).imagine(obs, generator=torch.Generator().manual_seed(0))
+    np.testing.assert_array_equal(a, b)
+
+
+def test_training_resumes_after_a_kill_exactly(data, tmp_path):
+    config = tiny_config(steps=20, checkpoint_every=10)
+    full = train_imagination(data, str(tmp_path / "full"), config, progress=False)
+    part = tmp_path / "part"
+    train_imagination(data, str(part), config, progress=False)
+    # simulate a kill after step 10: drop the later checkpoint and the export
+    shutil.rmtree(part / "checkpoints" / "step_00000020")
+    train_imagination(data, str(part), config, progress=False)
+    a = load_pretrained(full).state_dict()
+    b = load_pretrained(part).state_dict()
+    for key in a:
+        torch.testing.assert_close(a[key], b[key], msg=key)
+
+
+def test_overfit_few_samples_loss_falls_and_samples_correlate(tmp_path):
+    path = tmp_path / "few.zarr"
+    synthetic_store(str(path), n_episodes=2, length=4, seed=1)
+    config = tiny_config(steps=400, batch_size=8, val_every=400, checkpoint_every=400,
+                         val_fraction=0.0, lr=2e-3, warmup_steps=10, crop=1.0)
+    out = train_imagination(str(path), str(tmp_path / "m"), config, progress=False)
+    log = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
+    model = load_pretrained(out)
+    store = EpisodeStore.open(str(path))
+    ep = store.episode(0)
+    obs = {k: ep[k] for k in ("rgb_wrist", "ee_pos", "ee_quat")}
+    imagined = model.imagine(obs, generator=torch.Generator().manual_seed(0))
+    real = ep["tactile_ff"]
+    corr = np.corrcoef(real.ravel(), imagined.ravel())[0, 1]
+    assert corr > 0.6, corr
+    first_loss = float(model.compute_loss(
+        {**{k: torch.as_tensor(v) for k, v in obs.items()},
+         "tactile_ff": torch.as_tensor(real)}, generator=torch.Generator().manual_seed(0)))
+    assert log[-1]["loss"] < 0.5 and first_loss < 0.5
+
+
+def test_mismatched_and_broken_checkpoints_are_refused(trained, tmp_path):
+    with pytest.raises(CheckpointError, match="tacff"):
+        load_pretrained(trained["tacff"], modality="tacrgb")
+    truncated = tmp_path / "trunc"
+    shutil.copytree(trained["tacff"], truncated)
+    weights = truncated / "model.safetensors"
+    weights.write_bytes(weights.read_bytes()[: 1000])
+    with pytest.raises(CheckpointError, match="truncated or corrupt"):
+        load_pretrained(truncated)
+    reshaped = tmp_path / "reshaped"
+    shutil.copytree(trained["tacff"], reshaped)
+    cfg = json.loads((reshaped / "config.json").read_text())
+    cfg["config"]["block_channels"] = [8, 16]
+    (reshaped / "config.json").write_text(json.dumps(cfg))
+    with pytest.raises(CheckpointError, match="shape"):
+        load_pretrained(reshaped)
+    foreign = tmp_path / "foreign"
+    foreign.mkdir()
+    (foreign / "config.json").write_text(json.dumps({"kind": "something-else"}))
+    with pytest.raises(CheckpointError, match="not a tacimag imagination model"):
+        load_pretrained(foreign)
+
+
+def test_cli_eval_refuses_a_dataset_of_other_shapes(trained, tmp_path, capsys):
+    other = tmp_path / "other.zarr"
+    store = EpisodeStore.create(str(other), {"task": "x", "action_dim": 6})
+    store.add_episode({"rgb_wrist": np.zeros((3, 48, 48, 3), np.uint8),
+                       "ee_pos": np.zeros((3, 3), np.float32),
+                       "ee_quat": np.zeros((3, 4), np.float32),
+                       "tactile_ff": np.zeros((3, 10, 14, 3), np.float32),
+                       "action": np.zeros((3, 6), np.float32)})
+    code = main(["eval-imagination", "--model", trained["tacff"], "--data", str(other)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "48" in err[0]
+
+
+def test_cli_eval_writes_metrics_and_figures(trained, data, tmp_path, capsys):
+    out = tmp_path / "eval"
+    code = main(["eval-imagination", "--model", trained["tacrgb"], "--data", data,
+                 "--out", str(out), "--json"])
+    assert code == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["modality"] == "tacrgb"
+    assert "ssim" in report["model"] and "baseline_background" in report
+    assert report["lpips"]["computed"] in (True, False)
+    for name in ("metrics.json", "metrics.md", "samples.png", "denoising.png"):
+        assert (out / name).stat().st_size > 0
+    table = (out / "metrics.md").read_text()
+    if not report["lpips"]["computed"]:
+        assert "not computed" in table
+
+
+def test_rerun_with_other_settings_is_refused(data, trained):
+    with pytest.raises(FileExistsError, match="other data or settings"):
+        train_imagination(data, trained["tacff"], tiny_config(steps=21), progress=False)
