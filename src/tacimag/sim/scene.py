@@ -50,6 +50,7 @@ class TaskScene:
     assets: str = ""
     mesh_files: dict[str, bytes] = field(default_factory=dict)
     contact: str = ""
+    equality: str = ""
 
 
 def look_at_xyaxes(eye, target, up=(0.0, 0.0, 1.0)) -> str:
@@ -165,6 +166,7 @@ def build_mjcf(config: SimConfig, task: TaskScene) -> str:
   <equality>
     <weld name="tcp_weld" body1="tcp_target" body2="gripper"
           relpose="0 0 {TCP_BELOW_PALM} 1 0 0 0" solref="0.02 1"/>
+    {task.equality}
   </equality>
   <actuator>
     <position name="finger_left" joint="finger_left" kp="{FINGER_KP}" dampratio="1"
