@@ -87,6 +87,15 @@ def bench_one(modality: str, preset: str, train_repeats: int = 5, latency_repeat
         obs = {k: v[:n] for k, v in _batch(spec, n).items()}
         reps = latency_repeats if n == 1 else max(3, latency_repeats // 5)
         row[f"ddim_latency_ms_b{n}"] = 1e3 * _median_s(lambda o=obs: model.imagine(o), reps)
+    # a batch-1 query is dominated by per-layer overhead: one thread avoids sync costs
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        obs = {k: v[:1] for k, v in _batch(spec, 1).items()}
+        row["ddim_latency_ms_b1_1thread"] = 1e3 * _median_s(lambda: model.imagine(obs),
+                                                             latency_repeats)
+    finally:
+        torch.set_num_threads(threads)
     return row
 
 
@@ -96,10 +105,12 @@ def bench_imagination(modalities=("tacff", "tacrgb"), presets=("quick",)) -> lis
 
 def format_bench_imagination(rows: list[dict]) -> str:
     head = (f"{'preset':<7}{'modality':<9}{'params(M)':>10}{'train fp32':>12}{'train bf16':>12}"
-            f"{'DDIM b1':>10}{'DDIM b64':>10}   (ms; batch {rows[0]['batch_size']})")
+            f"{'DDIM b1':>10}{'b1 1thr':>9}{'DDIM b64':>10}   (ms; train batch "
+            f"{rows[0]['batch_size']})")
     lines = [head]
     for r in rows:
         lines.append(f"{r['preset']:<7}{r['modality']:<9}{r['params_m']:>10.2f}"
                      f"{r['train_step_ms_fp32']:>12.0f}{r['train_step_ms_bf16']:>12.0f}"
-                     f"{r['ddim_latency_ms_b1']:>10.1f}{r['ddim_latency_ms_b64']:>10.0f}")
+                     f"{r['ddim_latency_ms_b1']:>10.1f}{r['ddim_latency_ms_b1_1thread']:>9.1f}"
+                     f"{r['ddim_latency_ms_b64']:>10.0f}")
     return "\n".join(lines)

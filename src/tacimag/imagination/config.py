@@ -27,6 +27,8 @@ class ImaginationConfig:
             fraction of the camera image side.
         n_obs_steps: observation steps conditioned on (the paper uses 1).
         block_channels: U-Net widths per level.
+        blocks_per_level: residual blocks per U-Net level (1 keeps a batch-1
+            DDIM-10 query within the CPU latency budget; the paper preset uses 2).
         tacrgb_size: internal (H, W) at which TacRGB is generated; results
             are resized to the sensor's resolution.
         tacrgb_unshuffle: space-to-depth factor before the TacRGB U-Net.
@@ -48,6 +50,7 @@ class ImaginationConfig:
     crop: float = 0.9
     n_obs_steps: int = 1
     block_channels: tuple[int, ...] = (32, 64)
+    blocks_per_level: int = 1
     tacrgb_size: tuple[int, int] = (64, 80)
     tacrgb_unshuffle: int = 4
     prediction_type: str = "sample"
@@ -77,11 +80,11 @@ class ImaginationConfig:
 
     @classmethod
     def paper(cls, modality: str = "tacff", **overrides) -> ImaginationConfig:
+        channels = (64, 128, 256) if modality == "tacrgb" else (64, 128)
         base = cls(
-            modality=modality, encoder="resnet18", block_channels=(64, 128, 256)
-            if modality == "tacrgb" else (64, 128), tacrgb_size=(120, 160), tacrgb_unshuffle=4,
-            steps=50000, batch_size=64, lr=1e-4, warmup_steps=500,
-            mixed_precision="bf16", val_every=2000, checkpoint_every=2000,
+            modality=modality, encoder="resnet18", block_channels=channels, blocks_per_level=2,
+            tacrgb_size=(120, 160), tacrgb_unshuffle=4, steps=50000, batch_size=64, lr=1e-4,
+            warmup_steps=500, mixed_precision="bf16", val_every=2000, checkpoint_every=2000,
         )
         return replace(base, **overrides)
 

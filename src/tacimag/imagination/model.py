@@ -117,12 +117,14 @@ class TactileImagination(nn.Module):
         if spec.modality == "tacff":
             rows, cols, channels = spec.tactile_shape
             self.target_chw = (channels, rows, cols)
-            self.denoiser = ConditionalUNet2D(channels, rows, cols, cond_dim, config.block_channels)
+            self.denoiser = ConditionalUNet2D(channels, rows, cols, cond_dim, config.block_channels,
+                                              blocks_per_level=config.blocks_per_level)
         else:
             ih, iw = config.tacrgb_size
             self.target_chw = (3, ih, iw)
             self.denoiser = ConditionalUNet2D(
-                3, ih, iw, cond_dim, config.block_channels, unshuffle=config.tacrgb_unshuffle
+                3, ih, iw, cond_dim, config.block_channels, unshuffle=config.tacrgb_unshuffle,
+                blocks_per_level=config.blocks_per_level,
             )
         self.register_buffer("state_min", torch.tensor(spec.state_min, dtype=torch.float32))
         self.register_buffer("state_max", torch.tensor(spec.state_max, dtype=torch.float32))

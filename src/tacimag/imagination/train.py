@@ -1,44 +1,25 @@
-"""Training loop of the imagination model: ``tacimag train-imagination``.
+"""Training of the imagination model: ``tacimag train-imagination``.
 
-Read top to bottom: load and split the data by episode, fit the normalisation,
-build the model, then for each step draw a seeded batch, take an AdamW step
-under a cosine learning rate with warm-up, update the EMA; every
-``val_every`` steps measure the EMA model's loss on held-out episodes, every
-``checkpoint_every`` steps save the training state (resumable after a kill) and
-export the EMA model (``config.json`` + ``model.safetensors``).
-
-Batches are drawn from ``numpy.random.default_rng([seed, step, rank])``, so a
-resumed run sees exactly the batches an uninterrupted one would.
+Load and split the data by episode, fit the normalisation, build the model, and
+hand it to the shared loop (:func:`tacimag.models.training.run_training`:
+AdamW, cosine schedule with warm-up, EMA, validation on held-out episodes,
+resumable checkpoints); each checkpoint exports the EMA model as
+``config.json`` + ``model.safetensors`` in ``out``.
 """
 
 from __future__ import annotations
 
-import json
-import time
 from pathlib import Path
 
 import numpy as np
 import torch
-from accelerate import Accelerator
-from diffusers.optimization import get_cosine_schedule_with_warmup
-from tqdm import tqdm
 
 from tacimag.data.frames import load_frames, split_episodes, state_keys, state_vector
 from tacimag.data.store import DatasetError, EpisodeStore
 from tacimag.imagination.config import DATASET_KEY, ImaginationConfig
 from tacimag.imagination.model import TactileImagination, fit_spec
 from tacimag.imagination.pretrained import save_pretrained
-from tacimag.models.checkpoint import (
-    CheckpointError,
-    latest_training_state,
-    load_module_state,
-    load_optimizer,
-    optimizer_tensors,
-    read_json,
-    read_tensors,
-    save_training_state,
-)
-from tacimag.models.ema import EMA
+from tacimag.models.training import TrainSettings, check_run_folder, run_training
 
 
 def sensor_background(store: EpisodeStore, tactile: np.ndarray) -> np.ndarray:
@@ -111,55 +92,15 @@ def validation_loss(model: TactileImagination, frames: dict[str, torch.Tensor], 
     return sum(losses) / len(index)
 
 
-def _run_identity(data: str, config: ImaginationConfig) -> dict:
-    """What makes a run: its data and configuration (JSON-normalised for comparison)."""
-    return json.loads(json.dumps({"data": str(Path(data).resolve()), "config": config.to_dict()}))
-
-
 def train_imagination(data: str, out: str, config: ImaginationConfig, progress: bool = True
                       ) -> Path:
     """Train (or resume) an imagination model into the folder ``out``."""
     config.validate()
-    out_dir = Path(out)
-    identity = _run_identity(data, config)
-    run_file = out_dir / "run.json"
-    if out_dir.exists() and any(out_dir.iterdir()):
-        if not run_file.is_file():
-            raise FileExistsError(f"{out_dir} exists and is not a tacimag imagination run; "
-                                  "choose another --out")
-        previous = read_json(run_file)
-        if previous != identity:
-            raise FileExistsError(
-                f"{out_dir} holds a run with other data or settings; choose another --out "
-                "(nothing was changed)"
-            )
-
-    accelerator = Accelerator(mixed_precision=config.mixed_precision,
-                              cpu=not torch.cuda.is_available())
+    identity = {"data": str(Path(data).resolve()), "config": config.to_dict()}
+    check_run_folder(Path(out), identity)
     torch.manual_seed(config.seed)
     prepared = prepare_data(data, config)
     model = TactileImagination(config, prepared["spec"], prepared["background"])
-    optimizer = torch.optim.AdamW(model.parameters(), lr=config.lr,
-                                  weight_decay=config.weight_decay)
-    lr_schedule = get_cosine_schedule_with_warmup(optimizer, config.warmup_steps, config.steps)
-    ema = EMA(model, power=config.ema_power)
-
-    start_step = 0
-    state_dir = latest_training_state(out_dir)
-    if state_dir is not None:
-        meta = read_json(state_dir / "state.json")
-        tensors = read_tensors(state_dir / "state.safetensors")
-        load_module_state(model, tensors, "model.", str(state_dir))
-        load_optimizer(optimizer, tensors, meta["optimizer"])
-        lr_schedule.load_state_dict(meta["lr_schedule"])
-        ema.load_state_tensors(tensors)
-        start_step = int(meta["step"])
-    elif accelerator.is_main_process:
-        from tacimag.models.checkpoint import write_json
-
-        write_json(identity, run_file)
-
-    model, optimizer = accelerator.prepare(model, optimizer)
     train = prepared["train"]
     n_train = len(train[prepared["keys"][0]])
     extra = {
@@ -167,50 +108,23 @@ def train_imagination(data: str, out: str, config: ImaginationConfig, progress: 
                  "train_episodes": prepared["train_ids"], "val_episodes": prepared["val_ids"],
                  "train_frames": n_train},
     }
-    log_path = out_dir / "log.jsonl"
-    bar = tqdm(total=config.steps, initial=start_step, desc=f"imagination {config.modality}",
-               disable=not (progress and accelerator.is_main_process), unit="step")
-    started = time.time()
-    loss_value = float("nan")
-    for step in range(start_step, config.steps):
-        model.train()
-        rng = np.random.default_rng([config.seed, step, accelerator.process_index])
-        batch = _batch(train, rng.integers(0, n_train, config.batch_size))
-        generator = torch.Generator().manual_seed(int(rng.integers(2**62)))
-        with accelerator.autocast():
-            loss = accelerator.unwrap_model(model).compute_loss(batch, generator=generator)
-        accelerator.backward(loss)
-        optimizer.step()
-        lr_schedule.step()
-        optimizer.zero_grad(set_to_none=True)
-        ema.update(accelerator.unwrap_model(model))
-        loss_value = float(loss.detach())
-        bar.update(1)
-        bar.set_postfix(loss=f"{loss_value:.4f}")
 
-        done = step + 1
-        record = None
-        if done % config.val_every == 0 or done == config.steps:
-            record = {"step": done, "loss": loss_value, "lr": lr_schedule.get_last_lr()[0],
-                      "elapsed_s": time.time() - started}
-            if prepared["val"] is not None:
-                averaged = ema.averaged_model(accelerator.unwrap_model(model))
-                record["val_loss"] = validation_loss(averaged, prepared["val"], config.seed)
-                bar.set_postfix(loss=f"{loss_value:.4f}", val=f"{record['val_loss']:.4f}")
-        if accelerator.is_main_process and (done % config.checkpoint_every == 0
-                                            or done == config.steps):
-            unwrapped = accelerator.unwrap_model(model)
-            opt_tensors, opt_meta = optimizer_tensors(optimizer)
-            tensors = {f"model.{k}": v for k, v in unwrapped.state_dict().items()}
-            tensors.update(opt_tensors)
-            tensors.update(ema.state_tensors())
-            save_pretrained(ema.averaged_model(unwrapped), out_dir, {**extra, "step": done})
-            save_training_state(out_dir, done, tensors,
-                                {"optimizer": opt_meta, "lr_schedule": lr_schedule.state_dict()})
-        if record is not None and accelerator.is_main_process:
-            with open(log_path, "a") as f:
-                f.write(json.dumps(record) + "\n")
-    bar.close()
-    if start_step >= config.steps and not (out_dir / "model.safetensors").exists():
-        raise CheckpointError(f"{out_dir}: training state is complete but the model is missing")
-    return out_dir
+    def sample_batch(rng: np.random.Generator) -> dict:
+        return _batch(train, rng.integers(0, n_train, config.batch_size))
+
+    def validate(averaged: TactileImagination) -> dict:
+        if prepared["val"] is None:
+            return {}
+        return {"val_loss": validation_loss(averaged, prepared["val"], config.seed)}
+
+    def export(averaged: TactileImagination, step: int, _checkpoint: Path) -> None:
+        save_pretrained(averaged, out, {**extra, "step": step})
+
+    settings = TrainSettings(
+        steps=config.steps, lr=config.lr, weight_decay=config.weight_decay,
+        warmup_steps=config.warmup_steps, ema_power=config.ema_power,
+        mixed_precision=config.mixed_precision, val_every=config.val_every,
+        checkpoint_every=config.checkpoint_every, keep_checkpoints=2, seed=config.seed,
+    )
+    return run_training(model, out, identity, settings, sample_batch, export, validate,
+                        desc=f"imagination {config.modality}", progress=progress)

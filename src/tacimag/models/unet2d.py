@@ -89,7 +89,7 @@ class ConditionalUNet2D(nn.Module):
 
     def __init__(self, channels: int, height: int, width: int, cond_dim: int,
                  block_channels: tuple[int, ...] = (64, 128), unshuffle: int = 1,
-                 step_embed_dim: int = 64):
+                 step_embed_dim: int = 64, blocks_per_level: int = 2):
         super().__init__()
         if height % unshuffle or width % unshuffle:
             raise ValueError(f"grid {height}x{width} is not divisible by unshuffle={unshuffle}")
@@ -109,25 +109,24 @@ class ConditionalUNet2D(nn.Module):
         dims = [block_channels[0], *block_channels]
         in_out = list(zip(dims[:-1], dims[1:]))
         self.inp = nn.Conv2d(inner_c, dims[0], 3, padding=1)
-        self.down = nn.ModuleList()
-        for i, (c_in, c_out) in enumerate(in_out):
-            last = i == len(in_out) - 1
-            self.down.append(nn.ModuleList([
-                ConditionalResidualBlock2D(c_in, c_out, film_dim),
-                ConditionalResidualBlock2D(c_out, c_out, film_dim),
-                nn.Identity() if last else nn.Conv2d(c_out, c_out, 3, stride=2, padding=1),
-            ]))
-        self.mid = nn.ModuleList([
-            ConditionalResidualBlock2D(dims[-1], dims[-1], film_dim),
-            ConditionalResidualBlock2D(dims[-1], dims[-1], film_dim),
+
+        def blocks(c_in: int, c_out: int) -> nn.ModuleList:
+            return nn.ModuleList(
+                [ConditionalResidualBlock2D(c_in, c_out, film_dim)]
+                + [ConditionalResidualBlock2D(c_out, c_out, film_dim)
+                   for _ in range(blocks_per_level - 1)]
+            )
+
+        self.down = nn.ModuleList([blocks(c_in, c_out) for c_in, c_out in in_out])
+        self.downsample = nn.ModuleList([
+            nn.Conv2d(c_out, c_out, 3, stride=2, padding=1) for _, c_out in in_out[:-1]
+        ] + [nn.Identity()])
+        self.mid = blocks(dims[-1], dims[-1])
+        self.up = nn.ModuleList([blocks(2 * c_out, c_in) for c_in, c_out in reversed(in_out[1:])])
+        self.upsample = nn.ModuleList([
+            nn.ConvTranspose2d(c_in, c_in, 4, stride=2, padding=1)
+            for c_in, _ in reversed(in_out[1:])
         ])
-        self.up = nn.ModuleList()
-        for c_in, c_out in reversed(in_out[1:]):
-            self.up.append(nn.ModuleList([
-                ConditionalResidualBlock2D(2 * c_out, c_in, film_dim),
-                ConditionalResidualBlock2D(c_in, c_in, film_dim),
-                nn.ConvTranspose2d(c_in, c_in, 4, stride=2, padding=1),
-            ]))
         self.out = nn.Sequential(ConvBlock2D(dims[0], dims[0]), nn.Conv2d(dims[0], inner_c, 1))
 
     def forward(self, sample: torch.Tensor, timestep: torch.Tensor | int, cond: torch.Tensor
@@ -142,14 +141,17 @@ class ConditionalUNet2D(nn.Module):
 
         x = self.inp(x)
         skips = []
-        for block1, block2, downsample in self.down:
-            x = block2(block1(x, film), film)
+        for level, downsample in zip(self.down, self.downsample):
+            for block in level:
+                x = block(x, film)
             skips.append(x)
             x = downsample(x)
         for block in self.mid:
             x = block(x, film)
-        for block1, block2, upsample in self.up:
-            x = block2(block1(torch.cat([x, skips.pop()], dim=1), film), film)
+        for level, upsample in zip(self.up, self.upsample):
+            x = torch.cat([x, skips.pop()], dim=1)
+            for block in level:
+                x = block(x, film)
             x = upsample(x)
         x = self.out(x)
 

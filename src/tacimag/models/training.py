@@ -1,0 +1,153 @@
+"""The training loop both stages share: AdamW, cosine learning rate with warm-up,
+EMA, periodic validation, atomic checkpoints, exact resume, ``accelerate``.
+
+Read top to bottom in :func:`run_training`: check the output folder belongs to
+this run, build the optimiser and schedules, resume from the newest checkpoint,
+then for each step draw a seeded batch, take a step, update the EMA; every
+``val_every`` steps validate the EMA model, every ``checkpoint_every`` steps
+save the training state (model, EMA, optimiser, schedule) and hand the EMA
+model to ``export``. Batches come from ``numpy.random.default_rng([seed, step,
+rank])``, so a resumed run sees exactly the batches an uninterrupted one would.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from accelerate import Accelerator
+from diffusers.optimization import get_cosine_schedule_with_warmup
+from torch import nn
+from tqdm import tqdm
+
+from tacimag.models.checkpoint import (
+    latest_training_state,
+    load_module_state,
+    load_optimizer,
+    optimizer_tensors,
+    read_json,
+    read_tensors,
+    save_training_state,
+    write_json,
+)
+from tacimag.models.ema import EMA
+
+
+@dataclass(frozen=True)
+class TrainSettings:
+    steps: int
+    lr: float
+    weight_decay: float
+    warmup_steps: int
+    ema_power: float
+    mixed_precision: str
+    val_every: int
+    checkpoint_every: int
+    keep_checkpoints: int
+    seed: int
+
+
+def check_run_folder(out_dir: Path, identity: dict) -> None:
+    """Refuse to reuse a folder that holds something else (nothing is changed)."""
+    identity = json.loads(json.dumps(identity))
+    run_file = out_dir / "run.json"
+    if out_dir.exists() and any(out_dir.iterdir()):
+        if not run_file.is_file():
+            raise FileExistsError(f"{out_dir} exists and is not a tacimag training run; "
+                                  "choose another --out")
+        if read_json(run_file) != identity:
+            raise FileExistsError(
+                f"{out_dir} holds a run with other data or settings; choose another --out "
+                "(nothing was changed)"
+            )
+
+
+def run_training(model: nn.Module, out_dir: str | Path, identity: dict, settings: TrainSettings,
+                 sample_batch: Callable[[np.random.Generator], dict],
+                 export: Callable[[nn.Module, int, Path], None],
+                 validate: Callable[[nn.Module], dict] | None = None,
+                 desc: str = "train", progress: bool = True) -> Path:
+    """Train ``model`` (it has ``compute_loss(batch, generator)``) into ``out_dir``.
+
+    Args:
+        identity: what defines the run (data, configuration); a rerun with the
+            same identity resumes, another identity is refused.
+        sample_batch: draws a training batch from the given seeded generator.
+        export: called with (EMA model, step, checkpoint folder) at each
+            checkpoint, to write inference weights.
+        validate: returns metrics of the EMA model, logged to ``log.jsonl``.
+    """
+    out_dir = Path(out_dir)
+    check_run_folder(out_dir, identity)
+    accelerator = Accelerator(mixed_precision=settings.mixed_precision,
+                              cpu=not torch.cuda.is_available())
+    parameters = [p for p in model.parameters() if p.requires_grad]
+    optimizer = torch.optim.AdamW(parameters, lr=settings.lr, weight_decay=settings.weight_decay)
+    lr_schedule = get_cosine_schedule_with_warmup(optimizer, settings.warmup_steps, settings.steps)
+    ema = EMA(model, power=settings.ema_power)
+
+    start_step = 0
+    state_dir = latest_training_state(out_dir)
+    if state_dir is not None:
+        meta = read_json(state_dir / "state.json")
+        tensors = read_tensors(state_dir / "state.safetensors")
+        load_module_state(model, tensors, "model.", str(state_dir))
+        load_optimizer(optimizer, tensors, meta["optimizer"])
+        lr_schedule.load_state_dict(meta["lr_schedule"])
+        ema.load_state_tensors(tensors)
+        start_step = int(meta["step"])
+    elif accelerator.is_main_process:
+        write_json(identity, out_dir / "run.json")
+
+    prepared, optimizer = accelerator.prepare(model, optimizer)
+    log_path = out_dir / "log.jsonl"
+    bar = tqdm(total=settings.steps, initial=start_step, desc=desc, unit="step",
+               disable=not (progress and accelerator.is_main_process))
+    started = time.time()
+    for step in range(start_step, settings.steps):
+        model.train()
+        rng = np.random.default_rng([settings.seed, step, accelerator.process_index])
+        batch = sample_batch(rng)
+        generator = torch.Generator().manual_seed(int(rng.integers(2**62)))
+        with accelerator.autocast():
+            loss = accelerator.unwrap_model(prepared).compute_loss(batch, generator=generator)
+        accelerator.backward(loss)
+        optimizer.step()
+        lr_schedule.step()
+        optimizer.zero_grad(set_to_none=True)
+        ema.update(model)
+        loss_value = float(loss.detach())
+        bar.update(1)
+        bar.set_postfix(loss=f"{loss_value:.4f}")
+
+        done = step + 1
+        last = done == settings.steps
+        record = None
+        if done % settings.val_every == 0 or last:
+            record = {"step": done, "loss": loss_value, "lr": lr_schedule.get_last_lr()[0],
+                      "elapsed_s": time.time() - started}
+            if validate is not None:
+                record.update(validate(ema.averaged_model(model)))
+                shown = {k: f"{v:.4f}" for k, v in record.items() if k.startswith("val")}
+                bar.set_postfix(loss=f"{loss_value:.4f}", **shown)
+        if accelerator.is_main_process and (done % settings.checkpoint_every == 0 or last):
+            opt_tensors, opt_meta = optimizer_tensors(optimizer)
+            tensors = {f"model.{k}": v for k, v in model.state_dict().items()}
+            tensors.update(opt_tensors)
+            tensors.update(ema.state_tensors())
+            folder = save_training_state(
+                out_dir, done, tensors,
+                {"optimizer": opt_meta, "lr_schedule": lr_schedule.state_dict()},
+                keep=settings.keep_checkpoints,
+            )
+            export(ema.averaged_model(model), done, folder)
+        if record is not None and accelerator.is_main_process:
+            with open(log_path, "a") as f:
+                f.write(json.dumps(record) + "\n")
+    bar.close()
+    return out_dir
