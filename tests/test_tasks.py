@@ -46,3 +46,22 @@ def test_reset_is_seeded(env):
     for key in first:
         np.testing.assert_array_equal(first[key], again[key])
     assert not np.array_equal(first["ee_pos"], other["ee_pos"])
+
+
+def test_task_modules_import_no_other_task():
+    """What tasks share lives in base, meshes, scene or env, never in another task."""
+    import ast
+    import pathlib
+
+    import tacimag.sim.tasks as tasks
+
+    allowed = {"tacimag.sim.tasks.base", "tacimag.sim.meshes", "tacimag.sim.scene",
+               "tacimag.sim.env"}
+    for path in pathlib.Path(tasks.__file__).parent.glob("*.py"):
+        if path.name in ("__init__.py", "base.py"):
+            continue
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom) and (node.module or "").startswith("tacimag"):
+                assert node.module in allowed, f"{path.name} imports {node.module}"
+            if isinstance(node, ast.Import):
+                assert not any(a.name.startswith("tacimag") for a in node.names), path.name

@@ -8,7 +8,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from tacimag.sim import SimConfig, TacimagEnv
+from tacimag.sim import SimConfig, TacimagEnv, meshes
 from tacimag.sim.tasks import bulb as bulb_task
 from tacimag.sim.tasks import gear as gear_task
 from tacimag.sim.tasks.bulb import BulbInstallation
@@ -195,7 +195,10 @@ def test_bulb_lights_up_on_success(bulb_env):
     [
         bulb_task.threaded_base(),
         bulb_task.ribbed_glass(),
-        gear_task.prism_mesh(1.0, 1.0),
+        meshes.prism_mesh(1.0, 1.0),
+        meshes.box_mesh([((0.0, 0.0, 0.0), (0.01, 0.02, 0.03))]),
+        meshes.spherical_cap(np.zeros(3), 1.0, 0.001, 0.00035),
+        meshes.spherical_cap(np.zeros(3), -1.0, 0.001, 0.00035),
         gear_task.gear_mesh(gear_task.BORE_RADIUS),
         gear_task.gear_mesh(gear_task.BORE_RADIUS, chamfer=0.0, arc_points=2),
     ],

@@ -153,3 +153,23 @@ def test_tacff_shear_shows_the_contact(env):
         assert touching_arr.any() and first > 0
         free = shear_arr[:first]  # holding the plug in the air, moving
         assert shear_arr[touching_arr].mean() > 3.0 * free.max(), (shear_arr, touching_arr)
+
+
+def test_body_contact_force(env):
+    """The env's body-to-body force: symmetric, by name or id, zero in free air."""
+    part, fixture = env.task.part, env.task.fixture
+    ids = (env.model.body(part).id, env.model.body(fixture).id)
+    forces = []
+
+    def record(obs, e):
+        force = e.body_contact_force(part, fixture)
+        assert e.body_contact_force(*ids) == force
+        assert e.body_contact_force(fixture, part) == pytest.approx(force)
+        forces.append(force)
+
+    env.reset(seed=0)
+    assert env.body_contact_force(part, fixture) == 0.0  # held in the air
+    rollout(env, 0, expert_policy, on_step=record)
+    assert max(forces) > 0.5  # the expert touches the rim before it inserts
+    with pytest.raises(ValueError):
+        env.body_contact_force(part, "no_such_body")

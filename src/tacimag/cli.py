@@ -173,6 +173,31 @@ def cmd_demo(args) -> int:
     return 0
 
 
+def cmd_train_policy(args) -> int:
+    from tacimag.policy.config import PolicyConfig
+    from tacimag.policy.train import train_policy
+
+    overrides = {k: v for k, v in (("steps", args.steps), ("seed", args.seed),
+                                   ("batch_size", args.batch_size), ("camera", args.camera))
+                 if v is not None}
+    config = PolicyConfig.preset(args.preset, args.tactile, **overrides)
+    out = train_policy(args.data, args.out, config, imagination=args.imagination)
+    print(f"policy run: {out}")
+    return 0
+
+
+def cmd_evaluate(args) -> int:
+    from tacimag.evaluation.rollout import evaluate_policy, format_eval
+
+    report = evaluate_policy(args.run, checkpoints=args.checkpoints, inits=args.inits,
+                             workers=args.workers, videos=args.videos)
+    if args.json:
+        print(json.dumps({k: v for k, v in report.items() if k != "rollouts"}, indent=2))
+    else:
+        print(format_eval(report))
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="tacimag",
@@ -233,6 +258,28 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-frames", type=int)
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_eval_imagination)
+
+    p = sub.add_parser("train-policy", help="train a stage-2 touch-informed diffusion policy")
+    p.add_argument("--data", required=True)
+    p.add_argument("--tactile", required=True,
+                   choices=["vision", "rgb_real", "ff_real", "rgb_imag", "ff_imag"])
+    p.add_argument("--imagination", metavar="MODEL", help="imagination model (for *_imag)")
+    p.add_argument("--out", required=True, help="run folder; rerunning resumes it")
+    p.add_argument("--preset", default="quick", choices=["quick", "paper"])
+    p.add_argument("--steps", type=int)
+    p.add_argument("--seed", type=int)
+    p.add_argument("--batch-size", type=int)
+    p.add_argument("--camera")
+    p.set_defaults(func=cmd_train_policy)
+
+    p = sub.add_parser("evaluate", help="closed-loop rollouts of a policy run's last checkpoints")
+    p.add_argument("--run", required=True)
+    p.add_argument("--checkpoints", type=int, default=10)
+    p.add_argument("--inits", type=int, default=50)
+    p.add_argument("--workers", type=int, default=2)
+    p.add_argument("--videos", type=int, default=2)
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_evaluate)
 
     p = sub.add_parser("bench", help="benchmarks")
     p.add_argument("what", choices=["sim", "imagination"])

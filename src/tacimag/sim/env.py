@@ -257,6 +257,32 @@ class TacimagEnv(gym.Env):
             total += self._force_buffer[0]
         return total
 
+    def body_contact_force(self, body_a: str | int, body_b: str | int) -> float:
+        """Total normal force (N) of the contacts between a geom of body ``a`` and
+        one of body ``b`` (a body's geoms are those attached to it directly)."""
+        m, d = self.model, self.data
+
+        def body_id(body):
+            if isinstance(body, (int, np.integer)):
+                return int(body)
+            found = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, body)
+            if found < 0:
+                raise ValueError(f"no body named {body!r}")
+            return found
+
+        ba, bb = body_id(body_a), body_id(body_b)
+        if d.ncon == 0:
+            return 0.0
+        bodies = m.geom_bodyid[d.contact.geom[: d.ncon]]
+        pair = ((bodies[:, 0] == ba) & (bodies[:, 1] == bb)) | (
+            (bodies[:, 0] == bb) & (bodies[:, 1] == ba)
+        )
+        total = 0.0
+        for i in np.flatnonzero(pair):
+            mujoco.mj_contactForce(m, d, int(i), self._force_buffer)
+            total += self._force_buffer[0]
+        return total
+
     # ------------------------------------------------------------ observation
     def _render_camera(self, name: str) -> np.ndarray:
         if self._camera_renderer is None:

@@ -1,9 +1,17 @@
-"""What every task provides, and small helpers that experts share.
+"""What every task provides, and what tasks and experts share.
 
 A task is one module in :mod:`tacimag.sim.tasks` with a :class:`Task`
 subclass: its scene fragment, a seeded reset, a success test, a maximum episode
 length and a scripted expert that uses privileged simulator state and reacts
 to contact. Register it in ``tacimag.sim.tasks.TASKS``.
+
+A task module imports from this module, :mod:`tacimag.sim.meshes`,
+:mod:`tacimag.sim.scene` and :mod:`tacimag.sim.env` only, never from another
+task: what two tasks share lives here (yaw and quaternion helpers, action
+helpers, MJCF box helpers, and the held-part insertion task and expert that
+``usb`` and ``plug`` are made of) or in :mod:`tacimag.sim.meshes` (procedural
+meshes). Contact forces are the env's: ``env.geom_contact_force`` and
+``env.body_contact_force``.
 """
 
 from __future__ import annotations
@@ -11,8 +19,10 @@ from __future__ import annotations
 from abc import ABC, abstractmethod
 from typing import TYPE_CHECKING
 
+import mujoco
 import numpy as np
 
+from tacimag.sim.meshes import mesh_assets
 from tacimag.sim.scene import TaskScene
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -85,3 +95,316 @@ def upright_rotation(quat_wxyz: np.ndarray, gain: float = 0.5) -> np.ndarray:
     # the axis-angle of the inverse rotation, small-angle form
     axis_angle = -2.0 * np.array([x, y, z])
     return np.clip(gain * axis_angle / 0.05, -1.0, 1.0)
+
+
+def make_action(position, rotation, grip: float | None = None) -> np.ndarray:
+    """An action (float32) from its position and rotation parts and, for tasks
+    with a gripper, the finger command."""
+    parts = [position, rotation] if grip is None else [position, rotation, [grip]]
+    return np.concatenate(parts).astype(np.float32)
+
+
+# ---------------------------------------------------------------- episode starts
+#: finger opening (m) of a task that starts with the gripper open
+START_OPENING = 0.05
+
+
+def set_free_pose(env: TacimagEnv, joint: str, pos, quat=(1.0, 0.0, 0.0, 0.0)) -> None:
+    """Place a body by its free joint ``joint`` (writes ``qpos`` only)."""
+    adr = env.model.joint(joint).qposadr[0]
+    env.data.qpos[adr : adr + 3] = pos
+    env.data.qpos[adr + 3 : adr + 7] = quat
+
+
+def start_holding(env: TacimagEnv, tcp, opening: float, joint: str, part_pos,
+                  settle_steps: int = 8) -> None:
+    """Start upright at ``tcp`` squeezing a part (free joint ``joint``, placed
+    upright at ``part_pos``) whose width across the pads is ``opening``."""
+    env.set_gripper_pose(tcp, opening=opening)
+    set_free_pose(env, joint, part_pos)
+    env.set_finger_target(1.0)
+    env.settle(steps=settle_steps)
+
+
+def start_open(env: TacimagEnv, tcp, quat=(1.0, 0.0, 0.0, 0.0), settle_steps: int = 4) -> None:
+    """Start at ``tcp`` with the fingers open (``START_OPENING``) and kept open."""
+    env.set_gripper_pose(tcp, quat, opening=START_OPENING)
+    env.set_finger_target(-1.0)
+    env.settle(steps=settle_steps)
+
+
+# ---------------------------------------------------------------- yaw and quaternions
+def quat_yaw(quat_wxyz) -> float:
+    """Rotation about world z of a frame given by its quaternion (radians): the
+    heading of its x axis projected on the table."""
+    w, x, y, z = quat_wxyz
+    return float(np.arctan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z)))
+
+
+def yaw_quat(yaw: float) -> np.ndarray:
+    """The quaternion (w, x, y, z) of a rotation by ``yaw`` about world z."""
+    return np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
+
+
+def wrap_angle(angle: float, period: float = 2 * np.pi) -> float:
+    """``angle`` mapped into [-period / 2, period / 2)."""
+    return float((angle + period / 2) % period - period / 2)
+
+
+def rotation_towards(current_quat, target_quat, gain: float = 0.5) -> np.ndarray:
+    """Rotation part of an action that turns the gripper towards ``target_quat``.
+
+    The error rotation is taken the short way round in the world frame (as the
+    action's rotation is) and clipped to one action unit (0.05 rad) per axis.
+    """
+    inverse = np.empty(4)
+    mujoco.mju_negQuat(inverse, np.asarray(current_quat, dtype=float))
+    error = np.empty(4)
+    mujoco.mju_mulQuat(error, np.asarray(target_quat, dtype=float), inverse)
+    if error[0] < 0:
+        error = -error
+    axis_angle = np.empty(3)
+    mujoco.mju_quat2Vel(axis_angle, error, 1.0)
+    return np.clip(gain * axis_angle / 0.05, -1.0, 1.0)
+
+
+# ---------------------------------------------------------------- MJCF boxes
+#: stiff contacts for a fixture with a tight fit (they win over the part's: higher
+#: priority), so that the solver's penetration stays well under the clearance
+STIFF_CONTACT = 'priority="2" solref="0.004 1" solimp="0.95 0.99 0.0002"'
+
+
+def box_geom(name: str, cls: str, pos, half, extra: str = "", digits: int | None = 6) -> str:
+    """An MJCF box geom (``name`` may be empty); ``half`` are its half-sizes.
+
+    Numbers are written with ``digits`` decimals, or exactly (shortest
+    round-trip form) with ``digits=None``.
+    """
+    def number(v) -> str:
+        return str(v) if digits is None else f"{v:.{digits}f}"
+
+    p = " ".join(number(v) for v in pos)
+    s = " ".join(number(v) for v in half)
+    label = f'name="{name}" ' if name else ""
+    return f'<geom {label}class="{cls}" type="box" pos="{p}" size="{s}" {extra}/>'
+
+
+def hole_walls(half_x: float, half_y: float, wall: float, depth: float) -> list:
+    """Four boxes ``[(centre, half_sizes), ...]`` standing on the table (z = 0)
+    that leave a rectangular hole of ``2 half_x`` by ``2 half_y``, ``depth``
+    deep, centred at the origin; the +-x walls span the full outer width."""
+    a, b, w, h = half_x, half_y, wall, depth
+    return [
+        ((a + w / 2, 0, h / 2), (w / 2, b + w, h / 2)),
+        ((-a - w / 2, 0, h / 2), (w / 2, b + w, h / 2)),
+        ((0, b + w / 2, h / 2), (a, w / 2, h / 2)),
+        ((0, -b - w / 2, h / 2), (a, w / 2, h / 2)),
+    ]
+
+
+# ---------------------------------------------------------------- held-part insertion
+class InsertionExpert(Expert):
+    """Approach with a lateral error, touch, lift, correct onto the axis, insert.
+
+    The task provides ``plug_tip(env)`` and ``port_mouth(env)`` (a point and a
+    yaw each: the plug's reference point and where it enters the port) and
+    ``touching(env)``. Subclasses set the tolerances.
+    """
+
+    error_range = (0.0025, 0.004)  # m, lateral approach error
+    hover = 0.005  # m above the mouth before descending
+    lift = 0.0015  # m above the rim for the correction
+    axis_tolerance = 0.0001  # m, lateral error accepted before inserting
+    yaw_tolerance = 0.004  # rad
+    yaw_period = 2 * np.pi  # the plug's symmetry about its axis
+    descend_step = 0.001  # m per step, until contact
+    insert_step = 0.002  # m the target leads the plug's tip downwards
+
+    def __init__(self, task, env, rng: np.random.Generator):
+        self.task, self.env = task, env
+        angle = rng.uniform(0.0, 2 * np.pi)
+        self.error = rng.uniform(*self.error_range) * np.array([np.cos(angle), np.sin(angle)])
+        self.phase = "approach"
+        self.touched_at: int | None = None  # step of the first plug-port contact
+        self.steps = 0
+
+    def _position_action(self, tip: np.ndarray, goal: np.ndarray, max_step: float) -> np.ndarray:
+        """Move the plug's tip towards ``goal`` by at most ``max_step``.
+
+        The action shifts the gripper's target (the mocap body); aiming the
+        target at ``tcp + step`` rather than adding to it keeps a blocked plug
+        from winding the target up: the contact force stays bounded.
+        """
+        env = self.env
+        delta = goal - tip
+        norm = float(np.linalg.norm(delta))
+        if norm > max_step:
+            delta *= max_step / norm
+        desired = env.tcp_pos + delta
+        return np.clip((desired - env.data.mocap_pos[0]) / 0.01, -1.0, 1.0)
+
+    def act(self, obs) -> np.ndarray:
+        env, task = self.env, self.task
+        self.steps += 1
+        tip, tip_yaw = task.plug_tip(env)
+        mouth, port_yaw = task.port_mouth(env)
+        touching = task.touching(env)
+        if touching and self.touched_at is None:
+            self.touched_at = self.steps
+        yaw_error = wrap_angle(port_yaw - tip_yaw, self.yaw_period)
+        lateral = np.linalg.norm(tip[:2] - mouth[:2])
+        if self.phase == "approach":
+            goal = np.array([*(mouth[:2] + self.error), mouth[2] + self.hover])
+            position = self._position_action(tip, goal, 0.01)
+            if np.linalg.norm(goal - tip) < 0.0015 and abs(yaw_error) < 0.02:
+                self.phase = "descend"
+        elif self.phase == "descend":
+            goal = np.array([*(mouth[:2] + self.error), tip[2] - self.descend_step])
+            position = self._position_action(tip, goal, self.descend_step)
+            if touching or tip[2] < mouth[2] - 0.003:
+                self.phase = "correct"
+                self.correct_z = max(tip[2], mouth[2]) + self.lift
+        elif self.phase == "correct":
+            goal = np.array([*mouth[:2], self.correct_z])
+            position = self._position_action(tip, goal, 0.004)
+            if lateral < self.axis_tolerance and abs(yaw_error) < self.yaw_tolerance:
+                self.phase = "insert"
+        else:  # insert: push down, keep the tip on the axis
+            goal = np.array([*mouth[:2], tip[2] - self.insert_step])
+            position = self._position_action(tip, goal, self.insert_step)
+        target_quat = np.empty(4)
+        mujoco.mju_mulQuat(target_quat, yaw_quat(yaw_error), yaw_quat(quat_yaw(env.tcp_quat)))
+        rotation = rotation_towards(env.tcp_quat, target_quat)
+        return make_action(position, rotation)
+
+
+class InsertionTask(Task):
+    """A part held in the gripper (body and free joint ``part``) goes into a
+    fixture (the mocap body ``fixture``) on the table: what ``usb`` and ``plug``
+    share.
+
+    Frames: the part frame has its origin at the grasp centre (the TCP), z up;
+    the fixture frame has its origin on the table at the insertion axis. A
+    subclass writes the scene and sets the class attributes below. Reset: the
+    fixture at a random position (+-``fixture_xy_range``) and yaw
+    (+-``fixture_yaw_range``); the gripper 40-70 mm above the part's seat, up to
+    30 mm off laterally, upright with yaw 0, squeezing the part. Success: the
+    mean distance of ``part_keypoints`` (part frame) to ``seated_keypoints``
+    (fixture frame) is below ``success_distance``; with ``half_turn_symmetric``
+    the nearer of the two assignments counts (the part fits either way round).
+    """
+
+    camera = "wrist"
+    uses_gripper = False
+    max_episode_steps = 120
+    part = "plug"
+    fixture = "port"
+    fixture_xy_range = 0.04
+    fixture_yaw_range = np.pi / 3
+    #: height (m) of the fixture's face, where the part's tip enters
+    mouth_height = 0.0
+    #: z (m) of the part's tip in the part frame (negative: below the TCP)
+    tip_z = 0.0
+    #: finger opening (m) of the grasp, the part's width across the pads
+    grasp_opening = 0.0
+    part_keypoints = np.zeros((0, 3))
+    seated_keypoints = np.zeros((0, 3))
+    half_turn_symmetric = False
+    success_distance = 0.0
+    expert_type: type[InsertionExpert] = InsertionExpert
+
+    #: MJCF ``<material>`` assets of the part and the fixture
+    materials = ""
+
+    def part_geoms(self) -> tuple[list[str], dict[str, bytes]]:
+        """The part's MJCF geoms (part frame) and their mesh files."""
+        raise NotImplementedError
+
+    def fixture_geoms(self) -> tuple[list[str], dict[str, bytes]]:
+        """The fixture's MJCF geoms (fixture frame) and their mesh files."""
+        raise NotImplementedError
+
+    def scene(self) -> TaskScene:
+        part, part_meshes = self.part_geoms()
+        fixture, fixture_meshes = self.fixture_geoms()
+        meshes = {**part_meshes, **fixture_meshes}
+        indent = "\n      "
+        worldbody = f"""
+    <body name="{self.part}" pos="0 0 0.3">
+      <freejoint name="{self.part}"/>
+      {indent.join(part)}
+    </body>
+    <body name="{self.fixture}" mocap="true" pos="0 0 0">
+      {indent.join(fixture)}
+    </body>"""
+        return TaskScene(worldbody=worldbody, assets=mesh_assets(meshes) + self.materials,
+                         mesh_files=meshes)
+
+    def reset(self, env, rng: np.random.Generator, options: dict | None = None) -> None:
+        m, d = env.model, env.data
+        xy = rng.uniform(-self.fixture_xy_range, self.fixture_xy_range, size=2)
+        self.fixture_yaw = float(rng.uniform(-self.fixture_yaw_range, self.fixture_yaw_range))
+        mocap = m.body(self.fixture).mocapid[0]
+        d.mocap_pos[mocap] = [xy[0], xy[1], 0.0]
+        d.mocap_quat[mocap] = yaw_quat(self.fixture_yaw)
+        start_xy = xy + rng.uniform(-0.03, 0.03, size=2)
+        start_z = self.mouth_height - self.tip_z + rng.uniform(0.04, 0.07)
+        tcp = np.array([start_xy[0], start_xy[1], start_z])
+        start_holding(env, tcp, self.grasp_opening, self.part, tcp)
+        self._part_body = m.body(self.part).id
+        self._fixture_body = m.body(self.fixture).id
+
+    def fixture_pose(self, env) -> tuple[np.ndarray, np.ndarray]:
+        """The fixture's position and (3, 3) rotation matrix."""
+        mocap = env.model.body(self.fixture).mocapid[0]
+        pos = env.data.mocap_pos[mocap].copy()
+        rot = np.empty(9)
+        mujoco.mju_quat2Mat(rot, env.data.mocap_quat[mocap])
+        return pos, rot.reshape(3, 3)
+
+    def keypoints(self, env) -> np.ndarray:
+        """(K, 3) world positions of the part's keypoints."""
+        body = env.data.body(self.part)
+        return body.xpos + self.part_keypoints @ body.xmat.reshape(3, 3).T
+
+    def keypoint_targets(self, env) -> np.ndarray:
+        """(K, 3) where the keypoints are when the part is seated."""
+        pos, rot = self.fixture_pose(env)
+        return pos + self.seated_keypoints @ rot.T
+
+    def keypoint_distance(self, env) -> float:
+        points, targets = self.keypoints(env), self.keypoint_targets(env)
+        orders = (targets, targets[::-1]) if self.half_turn_symmetric else (targets,)
+        return float(min(np.linalg.norm(points - t, axis=1).mean() for t in orders))
+
+    def success(self, env) -> bool:
+        return self.keypoint_distance(env) < self.success_distance
+
+    def plug_tip(self, env) -> tuple[np.ndarray, float]:
+        """The part's tip on its axis (z = ``tip_z`` in the part frame) and its yaw."""
+        body = env.data.body(self.part)
+        rot = body.xmat.reshape(3, 3)
+        return body.xpos + rot @ np.array([0.0, 0.0, self.tip_z]), quat_yaw(body.xquat)
+
+    def port_mouth(self, env) -> tuple[np.ndarray, float]:
+        """The centre of the fixture's face on the insertion axis and its yaw."""
+        pos, _ = self.fixture_pose(env)
+        return pos + np.array([0.0, 0.0, self.mouth_height]), self.fixture_yaw
+
+    def touching(self, env, threshold: float = 0.5) -> bool:
+        """Whether the physics reports more than ``threshold`` N of part-fixture contact."""
+        return env.body_contact_force(self._part_body, self._fixture_body) > threshold
+
+    def privileged_state(self, env) -> dict[str, np.ndarray]:
+        pos, _ = self.fixture_pose(env)
+        body = env.data.body(self.part)
+        return {
+            f"{self.fixture}_pos": pos.astype(np.float32),
+            f"{self.fixture}_yaw": np.array([self.fixture_yaw], dtype=np.float32),
+            f"{self.part}_pos": body.xpos.astype(np.float32),
+            f"{self.part}_quat": body.xquat.astype(np.float32),
+            "keypoint_distance": np.array([self.keypoint_distance(env)], dtype=np.float32),
+        }
+
+    def expert(self, env, rng: np.random.Generator) -> Expert:
+        return self.expert_type(self, env, rng)

@@ -36,10 +36,18 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
-from tacimag.sim.meshes import to_binary_stl
+from tacimag.sim.meshes import closed_tube, prism_mesh, to_binary_stl
 from tacimag.sim.scene import TaskScene
-from tacimag.sim.tasks.base import Expert, Task, move_towards
-from tacimag.sim.tasks.gear import prism_mesh, wrap_angle, yaw_of
+from tacimag.sim.tasks.base import (
+    Expert,
+    Task,
+    make_action,
+    move_towards,
+    quat_yaw,
+    start_open,
+    wrap_angle,
+    yaw_quat,
+)
 
 PITCH = 0.0025  # m per turn
 LEAD = PITCH / (2 * np.pi)  # m per rad
@@ -65,18 +73,6 @@ UNLIT = np.array([0.93, 0.93, 0.88, 1.0])
 
 
 # ---------------------------------------------------------------------- meshes
-def _grid_faces(rows: int, cols: int) -> np.ndarray:
-    """Triangles of a (rows, cols) vertex grid whose columns wrap around; outward
-    winding when rows go up (+z) and columns counter-clockwise."""
-    r, c = np.meshgrid(np.arange(rows - 1), np.arange(cols), indexing="ij")
-    a = r * cols + c
-    b = r * cols + (c + 1) % cols
-    up_a, up_b = a + cols, b + cols
-    return np.concatenate(
-        [np.stack([a, b, up_b], -1).reshape(-1, 3), np.stack([a, up_b, up_a], -1).reshape(-1, 3)]
-    )
-
-
 def threaded_base(columns: int = 40, rows: int = 57) -> tuple[np.ndarray, np.ndarray]:
     """The screw base: a closed cylinder whose radius follows a right-hand thread."""
     theta = np.linspace(0.0, 2 * np.pi, columns, endpoint=False)
@@ -84,18 +80,8 @@ def threaded_base(columns: int = 40, rows: int = 57) -> tuple[np.ndarray, np.nda
     zz, tt = np.meshgrid(z, theta, indexing="ij")
     phase = 2 * np.pi * (zz / PITCH - tt / (2 * np.pi))
     radius = BASE_RADIUS - THREAD_DEPTH * (0.5 - 0.5 * np.cos(phase))
-    side = np.stack([radius * np.cos(tt), radius * np.sin(tt), zz], -1).reshape(-1, 3)
-    n = len(side)
-    verts = np.concatenate([side, [[0.0, 0.0, BASE_BOTTOM], [0.0, 0.0, BASE_TOP]]])
-    i = np.arange(columns)
-    j = (i + 1) % columns
-    top = (rows - 1) * columns
-    faces = np.concatenate([
-        _grid_faces(rows, columns),
-        np.stack([np.full(columns, n), j, i], 1),  # bottom cap, facing -z
-        np.stack([np.full(columns, n + 1), top + i, top + j], 1),  # top cap, facing +z
-    ])
-    return verts, faces
+    side = np.stack([radius * np.cos(tt), radius * np.sin(tt), zz], -1)
+    return closed_tube(side, [0.0, 0.0, BASE_BOTTOM], [0.0, 0.0, BASE_TOP])
 
 
 def ribbed_glass(columns: int = 120, rings: int = 40, rib_depth: float = RIB_DEPTH
@@ -107,33 +93,11 @@ def ribbed_glass(columns: int = 120, rings: int = 40, rib_depth: float = RIB_DEP
     pp, tt = np.meshgrid(polar, theta, indexing="ij")
     groove = np.maximum(np.cos(RIBS * tt), 0.0) ** 3  # narrow grooves between flat lands
     radius = GLASS_RADIUS - rib_depth * groove * np.sin(pp) ** 2
-    ring_verts = np.stack(
+    side = np.stack(
         [radius * np.sin(pp) * np.cos(tt), radius * np.sin(pp) * np.sin(tt), radius * np.cos(pp)],
         -1,
-    ).reshape(-1, 3)
-    n = len(ring_verts)
-    verts = np.concatenate([ring_verts, [[0.0, 0.0, -GLASS_RADIUS], [0.0, 0.0, GLASS_RADIUS]]])
-    i = np.arange(columns)
-    j = (i + 1) % columns
-    top = (rings - 2) * columns
-    faces = np.concatenate([
-        _grid_faces(rings - 1, columns),
-        np.stack([np.full(columns, n), j, i], 1),
-        np.stack([np.full(columns, n + 1), top + i, top + j], 1),
-    ])
-    return verts, faces
-
-
-def _equality_fragment(equality: str) -> dict[str, str]:
-    """Where the scene takes an ``<equality>`` fragment.
-
-    :class:`TaskScene` has no field for one yet; MJCF accepts a second
-    ``<equality>`` section, so until it has, the fragment closes and reopens the
-    ``<contact>`` section around its own.
-    """
-    if "equality" in getattr(TaskScene, "__dataclass_fields__", {}):
-        return {"equality": equality}
-    return {"contact": f"</contact><equality>{equality}</equality><contact>"}
+    )
+    return closed_tube(side, [0.0, 0.0, -GLASS_RADIUS], [0.0, 0.0, GLASS_RADIUS])
 
 
 class BulbInstallation(Task):
@@ -202,9 +166,7 @@ class BulbInstallation(Task):
             f'<joint name="bulb_thread" joint1="bulb_hinge" joint2="bulb_slide" '
             f'polycoef="0 {1.0 / LEAD:.6f} 0 0 0" solref="0.005 1"/>'
         )
-        return TaskScene(
-            worldbody=socket, assets=assets, mesh_files=meshes, **_equality_fragment(equality)
-        )
+        return TaskScene(worldbody=socket, assets=assets, mesh_files=meshes, equality=equality)
 
     # ------------------------------------------------------------------ state
     def _ids(self, env) -> None:
@@ -237,9 +199,7 @@ class BulbInstallation(Task):
         glass = self.glass_centre_at(socket_xy, LEAD * hinge)
         start = glass + [*rng.uniform(-0.01, 0.01, size=2), rng.uniform(0.03, 0.05)]
         yaw = rng.uniform(-np.pi / 2, np.pi / 2)
-        env.set_gripper_pose(start, [np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)], opening=0.05)
-        env.set_finger_target(-1.0)
-        env.settle(steps=3)
+        start_open(env, start, yaw_quat(yaw), settle_steps=3)
 
     @staticmethod
     def glass_centre_at(socket_xy, slide: float) -> np.ndarray:
@@ -311,7 +271,7 @@ class BulbInstallationExpert(Expert):
         env, task = self.env, self.task
         tcp, glass = env.tcp_pos, task.glass_centre(env)
         # yaw is commanded on the target (mocap) orientation, which the gripper follows
-        commanded_yaw = yaw_of(env.data.mocap_quat[0])
+        commanded_yaw = quat_yaw(env.data.mocap_quat[0])
         yaw_goal = commanded_yaw
         grip = 1.0
         target = glass.copy()
@@ -345,4 +305,4 @@ class BulbInstallationExpert(Expert):
         step = move_towards(tcp, target, 0.01)
         rz = np.clip(wrap_angle(yaw_goal - commanded_yaw) / 0.05, -1.0, 1.0)
         rotation = np.array([*_tilt_correction(env.tcp_quat), rz])
-        return np.concatenate([step, rotation, [grip]]).astype(np.float32)
+        return make_action(step, rotation, grip)

@@ -43,9 +43,20 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
-from tacimag.sim.meshes import to_binary_stl
+from tacimag.sim.meshes import prism_mesh, to_binary_stl
 from tacimag.sim.scene import TaskScene
-from tacimag.sim.tasks.base import Expert, Task, move_towards
+from tacimag.sim.tasks.base import (
+    Expert,
+    Task,
+    make_action,
+    move_towards,
+    quat_yaw,
+    rotation_towards,
+    set_free_pose,
+    start_open,
+    wrap_angle,
+    yaw_quat,
+)
 
 N_TEETH = 8
 TOOTH_PERIOD = 2 * np.pi / N_TEETH
@@ -68,35 +79,6 @@ SUCCESS_DISTANCE = 0.003
 SUCCESS_PHASE = np.deg2rad(6.0)
 SUCCESS_TILT = np.deg2rad(10.0)
 CARRY_Z = 0.070  # gear centre while carried: its bottom 25 mm above the shaft top
-
-
-def wrap_angle(angle: float, period: float = 2 * np.pi) -> float:
-    """``angle`` wrapped into [-period/2, period/2)."""
-    return float((angle + period / 2) % period - period / 2)
-
-
-def yaw_of(quat_wxyz: np.ndarray) -> float:
-    """Rotation about world z of a frame (its x axis projected on the table)."""
-    w, x, y, z = quat_wxyz
-    return float(np.arctan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z)))
-
-
-def rotation_towards_yaw(quat_wxyz: np.ndarray, yaw: float, gain: float = 1.0) -> np.ndarray:
-    """Rotation part of an action that turns the gripper to upright with ``yaw``.
-
-    The error rotation is taken in the world frame (as the action's rotation
-    is) and clipped to one action unit (0.05 rad) per axis.
-    """
-    target = np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
-    current_inv = np.empty(4)
-    mujoco.mju_negQuat(current_inv, np.asarray(quat_wxyz, dtype=float))
-    error = np.empty(4)
-    mujoco.mju_mulQuat(error, target, current_inv)
-    if error[0] < 0:
-        error = -error
-    axis_angle = np.empty(3)
-    mujoco.mju_quat2Vel(axis_angle, error, 1.0)
-    return np.clip(gain * axis_angle / 0.05, -1.0, 1.0)
 
 
 def contact_force_between(env, geoms_a: np.ndarray, geoms_b: np.ndarray) -> float:
@@ -193,26 +175,6 @@ def gear_mesh(bore_radius: float, chamfer: float = 0.0004, arc_points: int = 4
               np.stack([ring(4, i), ring(5, i), ring(5, j)], 1),  # bore wall
               np.stack([ring(4, i), ring(5, j), ring(4, j)], 1)]
     return verts, np.concatenate(faces)
-
-
-def prism_mesh(radius: float, half_height: float, sides: int = 16):
-    """A low-poly closed cylinder centred at 0 (cheaper to render than MuJoCo's
-    cylinder primitive, which the software renderer draws with many slices)."""
-    a = np.arange(sides) * 2 * np.pi / sides
-    ring = radius * np.stack([np.cos(a), np.sin(a)], axis=1)
-    verts = np.concatenate([
-        np.column_stack([ring, np.full(sides, -half_height)]),
-        np.column_stack([ring, np.full(sides, half_height)]),
-        [[0.0, 0.0, -half_height], [0.0, 0.0, half_height]],
-    ])
-    i = np.arange(sides)
-    j = (i + 1) % sides
-    n = sides
-    faces = np.concatenate([
-        np.stack([i, j, n + j], 1), np.stack([i, n + j, n + i], 1),
-        np.stack([np.full(n, 2 * n), j, i], 1), np.stack([np.full(n, 2 * n + 1), n + i, n + j], 1),
-    ])
-    return verts, faces
 
 
 # ---------------------------------------------------------------------- MJCF
@@ -359,24 +321,21 @@ class GearAssembly(Task):
         d.mocap_pos[m.body("gear_stand").mocapid[0]] = [*stand_xy, 0.0]
         base = m.body("gear_base").mocapid[0]
         d.mocap_pos[base] = [*base_xy, 0.0]
-        d.mocap_quat[base] = [np.cos(self.assembly_yaw / 2), 0, 0, np.sin(self.assembly_yaw / 2)]
+        d.mocap_quat[base] = yaw_quat(self.assembly_yaw)
         gear_yaw = rng.uniform(-np.pi, np.pi)
         gear_xy = stand_xy + rng.uniform(-0.002, 0.002, size=2)
-        adr = m.joint("gear").qposadr[0]
-        d.qpos[adr : adr + 3] = [*gear_xy, STAND_HEIGHT + GEAR_HALF_THICKNESS + 0.0005]
-        d.qpos[adr + 3 : adr + 7] = [np.cos(gear_yaw / 2), 0, 0, np.sin(gear_yaw / 2)]
+        set_free_pose(env, "gear", [*gear_xy, STAND_HEIGHT + GEAR_HALF_THICKNESS + 0.0005],
+                      yaw_quat(gear_yaw))
         start = np.array(
             [*(stand_xy + rng.uniform(-0.03, 0.03, size=2)), rng.uniform(0.09, 0.12)]
         )
-        env.set_gripper_pose(start, opening=0.05)
-        env.set_finger_target(-1.0)
-        env.settle(steps=4)
+        start_open(env, start)
 
     def gear_pos(self, env) -> np.ndarray:
         return env.body_pos("gear")
 
     def gear_yaw(self, env) -> float:
-        return yaw_of(env.data.body("gear").xquat)
+        return quat_yaw(env.data.body("gear").xquat)
 
     def seat_pos(self, env) -> np.ndarray:
         base = env.data.mocap_pos[env.model.body("gear_base").mocapid[0]]
@@ -436,7 +395,7 @@ class GearAssemblyExpert(Expert):
         tcp, gear = env.tcp_pos, task.gear_pos(env)
         offset = tcp - gear  # TCP relative to the gear's centre, fixed once grasped
         seat = task.seat_pos(env)
-        gripper_yaw = yaw_of(env.tcp_quat)
+        gripper_yaw = quat_yaw(env.tcp_quat)
         yaw_target = gripper_yaw
         grip, max_step = 1.0, 0.01
         if self.phase == "approach":
@@ -462,8 +421,8 @@ class GearAssemblyExpert(Expert):
         else:
             target, yaw_target, max_step = self._place(tcp, gear, offset, seat, gripper_yaw)
         step = move_towards(tcp, target, max_step)
-        rotation = rotation_towards_yaw(env.tcp_quat, yaw_target)
-        return np.concatenate([step, rotation, [grip]]).astype(np.float32)
+        rotation = rotation_towards(env.tcp_quat, yaw_quat(yaw_target), gain=1.0)
+        return make_action(step, rotation, grip)
 
     def _place(self, tcp, gear, offset, seat, gripper_yaw):
         """Phases once the gear is held: returns (TCP target, gripper yaw, max step)."""

@@ -22,7 +22,16 @@ from __future__ import annotations
 import numpy as np
 
 from tacimag.sim.scene import TaskScene
-from tacimag.sim.tasks.base import Expert, Task, move_towards, upright_rotation
+from tacimag.sim.tasks.base import (
+    Expert,
+    Task,
+    box_geom,
+    hole_walls,
+    make_action,
+    move_towards,
+    start_holding,
+    upright_rotation,
+)
 
 PEG_HALF = 0.006
 PEG_HALF_LENGTH = 0.025
@@ -40,16 +49,9 @@ class PegInHole(Task):
     max_episode_steps = 150
 
     def scene(self) -> TaskScene:
-        a, w, h = HOLE_HALF, WALL, HOLE_DEPTH
-        walls = []
-        for i, (px, py, sx, sy) in enumerate(
-            [(a + w / 2, 0, w / 2, a + w), (-a - w / 2, 0, w / 2, a + w),
-             (0, a + w / 2, a, w / 2), (0, -a - w / 2, a, w / 2)]
-        ):
-            walls.append(
-                f'<geom class="solid" name="hole_wall{i}" type="box" material="block" '
-                f'pos="{px} {py} {h / 2}" size="{sx} {sy} {h / 2}"/>'
-            )
+        boxes = hole_walls(HOLE_HALF, HOLE_HALF, WALL, HOLE_DEPTH)
+        walls = [box_geom(f"hole_wall{i}", "solid", pos, half, 'material="block"', digits=None)
+                 for i, (pos, half) in enumerate(boxes)]
         peg = f"""
     <body name="peg" pos="0 0 0.3">
       <freejoint name="peg"/>
@@ -74,12 +76,7 @@ class PegInHole(Task):
         start_xy = hole_xy + rng.uniform(-0.03, 0.03, size=2)
         start_z = HOLE_DEPTH + PEG_HALF_LENGTH + GRASP_BELOW_TCP + rng.uniform(0.04, 0.07)
         tcp = np.array([start_xy[0], start_xy[1], start_z])
-        env.set_gripper_pose(tcp, opening=2 * PEG_HALF)
-        peg_adr = env.model.joint("peg").qposadr[0]
-        d.qpos[peg_adr : peg_adr + 3] = tcp - [0.0, 0.0, GRASP_BELOW_TCP]
-        d.qpos[peg_adr + 3 : peg_adr + 7] = [1.0, 0.0, 0.0, 0.0]
-        env.set_finger_target(1.0)
-        env.settle(steps=8)
+        start_holding(env, tcp, 2 * PEG_HALF, "peg", tcp - [0.0, 0.0, GRASP_BELOW_TCP])
 
     def peg_bottom(self, env) -> np.ndarray:
         d = env.data
@@ -111,11 +108,9 @@ class PegInHoleExpert(Expert):
         self.error = rng.uniform(0.0025, 0.004) * np.array([np.cos(angle), np.sin(angle)])
         self.phase = "approach"
         self.contact_force = 0.5  # N, peg-block force that counts as touching
-        self.wall_geoms = [f"hole_wall{i}" for i in range(4)]
 
     def _touching(self) -> bool:
-        force = sum(self.env.geom_contact_force("peg", g) for g in self.wall_geoms)
-        return force > self.contact_force
+        return self.env.body_contact_force("peg", "hole") > self.contact_force
 
     def act(self, obs) -> np.ndarray:
         env, task = self.env, self.task
@@ -146,4 +141,4 @@ class PegInHoleExpert(Expert):
             target = np.array([*hole[:2], bottom[2] - 0.004]) + offset
             step = move_towards(tcp, target, 0.003)
         rotation = upright_rotation(env.tcp_quat)
-        return np.concatenate([step, rotation]).astype(np.float32)
+        return make_action(step, rotation)

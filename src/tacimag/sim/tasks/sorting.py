@@ -20,7 +20,15 @@ import numpy as np
 
 from tacimag.sim.meshes import dimpled_sphere, smooth_sphere, to_binary_stl
 from tacimag.sim.scene import GROUP_TACTILE, TaskScene
-from tacimag.sim.tasks.base import Expert, Task, move_towards, upright_rotation
+from tacimag.sim.tasks.base import (
+    Expert,
+    Task,
+    make_action,
+    move_towards,
+    set_free_pose,
+    start_open,
+    upright_rotation,
+)
 
 BALL_RADIUS = 0.020
 BOWLS = {"golf": np.array([-0.01, 0.12]), "pingpong": np.array([-0.01, -0.12])}
@@ -84,7 +92,7 @@ class BallSorting(Task):
 
     def reset(self, env, rng: np.random.Generator, options: dict | None = None) -> None:
         """Options: ``ball`` = ``golf`` or ``pingpong`` fixes the identity."""
-        m, d = env.model, env.data
+        m = env.model
         drawn = "golf" if rng.random() < 0.5 else "pingpong"
         self.identity = (options or {}).get("ball", drawn)
         if self.identity not in MASS:
@@ -95,13 +103,9 @@ class BallSorting(Task):
         ball.mass = MASS[self.identity]
         ball.inertia = INERTIA[self.identity] * MASS[self.identity] * BALL_RADIUS**2
         xy = np.array([rng.uniform(-0.03, 0.05), rng.uniform(-0.03, 0.03)])
-        adr = m.joint("ball").qposadr[0]
-        d.qpos[adr : adr + 3] = [xy[0], xy[1], BALL_RADIUS]
-        d.qpos[adr + 3 : adr + 7] = [1.0, 0.0, 0.0, 0.0]
+        set_free_pose(env, "ball", [xy[0], xy[1], BALL_RADIUS])
         start = np.array([*(xy + rng.uniform(-0.03, 0.03, size=2)), rng.uniform(0.10, 0.13)])
-        env.set_gripper_pose(start, opening=0.05)
-        env.set_finger_target(-1.0)
-        env.settle(steps=4)
+        start_open(env, start)
 
     def ball_pos(self, env) -> np.ndarray:
         return env.body_pos("ball")
@@ -174,4 +178,4 @@ class BallSortingExpert(Expert):
             target = np.array([*self.bowl, 0.055 if self.timer < 4 else 0.10])
         step = move_towards(tcp, target, 0.01)
         rotation = upright_rotation(env.tcp_quat)
-        return np.concatenate([step, rotation, [grip]]).astype(np.float32)
+        return make_action(step, rotation, grip)

@@ -1,0 +1,142 @@
+"""``tacimag evaluate``: closed-loop success of a trained policy, the paper's protocol.
+
+The last N checkpoints of a run are each rolled out from the same M
+environment initialisations (reset seeds ``INIT_SEED_BASE + i``, shared by
+every configuration so that they are compared on the same initial states), in
+parallel worker processes. Success is the task's own test. ``eval.json`` holds
+every rollout's outcome, the mean success with its 95% Wilson interval, and a
+few rollout videos show the cameras and the tactile stream the policy saw
+(real or imagined).
+"""
+
+from __future__ import annotations
+
+import math
+import multiprocessing as mp
+import time
+from pathlib import Path
+
+INIT_SEED_BASE = 100_000
+_worker_state: dict = {}
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """95% Wilson score interval of a binomial proportion."""
+    if n == 0:
+        return (float("nan"), float("nan"))
+    p = successes / n
+    denom = 1 + z**2 / n
+    centre = (p + z**2 / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z**2 / (4 * n**2)) / denom
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+def rollout(runner, env, init_seed: int, record: bool = False) -> dict:
+    """One closed-loop episode from ``env.reset(seed=init_seed)``."""
+    from tacimag.evaluation.video import compose_frame
+
+    obs, info = env.reset(seed=init_seed)
+    runner.reset(seed=init_seed)
+    frames, steps = [], 0
+    tactile_key = runner.policy.tactile.modality
+    while steps < env.max_episode_steps:
+        steps += 1
+        action = runner.act(obs)
+        if record:
+            extra = None
+            if runner.policy.config.source == "imagined" and runner.last_tactile is not None:
+                extra = {f"imagined {tactile_key}": runner.last_tactile}
+            frames.append(compose_frame(obs, extra_panels=extra))
+        obs, _, terminated, truncated, info = env.step(action)
+        if terminated or truncated:
+            break
+    return {"init_seed": init_seed, "success": bool(info["success"]), "steps": steps,
+            "frames": frames}
+
+
+def _init_worker(run_dir: str, task: str, preset: str, sim_overrides: dict) -> None:
+    import torch
+
+    import tacimag.sim as sim
+
+    torch.set_num_threads(1)  # one process per core
+    _worker_state.update(run_dir=run_dir, runners={},
+                         env=sim.make(task, preset=preset, **sim_overrides))
+
+
+def _worker_rollout(job: tuple[str, int, bool]) -> dict:
+    from tacimag.policy.deploy import PolicyRunner
+
+    weights, init_seed, record = job
+    runners = _worker_state["runners"]
+    if weights not in runners:
+        runners[weights] = PolicyRunner.load(_worker_state["run_dir"], weights)
+    result = rollout(runners[weights], _worker_state["env"], init_seed, record)
+    result["checkpoint"] = Path(weights).parent.name
+    return result
+
+
+def evaluate_policy(run_dir: str, checkpoints: int = 10, inits: int = 50, workers: int = 2,
+                    videos: int = 2, out: str | None = None, progress: bool = True) -> dict:
+    from tqdm import tqdm
+
+    from tacimag.data.store import EpisodeStore
+    from tacimag.evaluation.video import write_frames
+    from tacimag.models.checkpoint import CheckpointError, write_json
+    from tacimag.policy.pretrained import policy_checkpoints, read_policy_config
+
+    meta = read_policy_config(run_dir)
+    kept = policy_checkpoints(run_dir)
+    if not kept:
+        raise CheckpointError(f"{run_dir}: no policy checkpoints")
+    chosen = kept[-checkpoints:]
+    data_attrs = EpisodeStore.open(meta["data"]["path"]).attrs
+    task = data_attrs["task"]
+    sim_config = data_attrs.get("sim_config", {})
+    overrides = {k: sim_config[k] for k in ("camera_height", "camera_width", "tactile_height",
+                                            "tactile_width", "sensor_side", "calibration")
+                 if k in sim_config}
+    jobs = [(str(w), INIT_SEED_BASE + i, w == chosen[-1] and i < videos)
+            for w in chosen for i in range(inits)]
+    started = time.time()
+    results = []
+    ctx = mp.get_context("spawn")
+    with ctx.Pool(max(1, workers), initializer=_init_worker,
+                  initargs=(str(run_dir), task, "quick", overrides)) as pool:
+        for result in tqdm(pool.imap(_worker_rollout, jobs), total=len(jobs),
+                           desc=f"evaluate {meta['tactile']}", disable=not progress, unit="ep"):
+            results.append(result)
+    out_dir = Path(out or run_dir) / "eval"
+    out_dir.mkdir(parents=True, exist_ok=True)
+    video_files = []
+    for r in results:
+        if r["frames"]:
+            path = out_dir / f"rollout_{r['checkpoint']}_init{r['init_seed']}.mp4"
+            write_frames(r["frames"], path, fps=20, overwrite=True)
+            video_files.append(str(path))
+        r.pop("frames")
+    n_success = sum(r["success"] for r in results)
+    low, high = wilson_interval(n_success, len(results))
+    per_checkpoint = {}
+    for w in chosen:
+        name = w.parent.name
+        outcomes = [r["success"] for r in results if r["checkpoint"] == name]
+        per_checkpoint[name] = sum(outcomes) / len(outcomes)
+    report = {
+        "run": str(Path(run_dir).resolve()), "task": task, "tactile": meta["tactile"],
+        "checkpoints": [w.parent.name for w in chosen], "inits": inits,
+        "init_seeds": [INIT_SEED_BASE + i for i in range(inits)],
+        "n_rollouts": len(results), "successes": n_success,
+        "success_rate": n_success / len(results), "wilson95": [low, high],
+        "per_checkpoint": per_checkpoint, "rollouts": results, "videos": video_files,
+        "duration_s": time.time() - started,
+    }
+    write_json(report, Path(out or run_dir) / "eval.json")
+    return report
+
+
+def format_eval(report: dict) -> str:
+    low, high = report["wilson95"]
+    return (f"{report['task']} {report['tactile']}: success {report['success_rate']:.2f} "
+            f"[{low:.2f}, {high:.2f}] over {report['n_rollouts']} rollouts "
+            f"({len(report['checkpoints'])} checkpoints x {report['inits']} inits)")

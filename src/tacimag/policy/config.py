@@ -1,0 +1,131 @@
+"""Configuration of the touch-informed Diffusion Policy (stage 2), with presets.
+
+Timing (n_obs_steps = 2, horizon = 16, n_action_steps = 8)::
+
+    step:        t-1   t    t+1  ...  t+7  t+8  ...  t+15
+    observed:     o    o
+    predicted:         a    a    ...  a    a    ...  a      (16 actions)
+    executed:          a    a    ...  a                     (the first 8)
+
+The policy sees the observations of the last two steps (camera, tactile from
+its source, proprioception), predicts 16 actions starting at the current step,
+executes the first 8, then observes again.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, fields, replace
+
+# --tactile: (representation, source)
+TACTILE_CONFIGS = {
+    "vision": (None, "none"),
+    "rgb_real": ("tacrgb", "real"),
+    "ff_real": ("tacff", "real"),
+    "rgb_imag": ("tacrgb", "imagined"),
+    "ff_imag": ("tacff", "imagined"),
+}
+
+
+@dataclass(frozen=True)
+class PolicyConfig:
+    """Stage-2 policy and training settings.
+
+    Model:
+        tactile: one of ``TACTILE_CONFIGS``: which representation the policy
+            gets and from where (none, the measured signal, or the frozen
+            imagination model run online on each observation step).
+        camera: dataset key of the camera (default: the task's camera).
+        encoder: ``small`` (CPU) or ``resnet18`` (GroupNorm), for the camera
+            and, for TacRGB, the tactile image (the same architecture for real
+            and imagined TacRGB).
+        crop: random-crop fraction for the camera (centre crop at inference).
+        tactile_image_size: TacRGB is resized to this (H, W) before encoding.
+        n_obs_steps, horizon, n_action_steps: see the module docstring.
+        down_dims: widths of the temporal U-Net.
+        num_train_timesteps: DDPM steps (noise prediction); num_inference_steps:
+            DDIM steps per query (the paper's 10).
+        Imagined tactile is generated online, for every observation step of
+        every batch, at training and at rollout, as in the paper.
+    Training:
+        steps, batch_size, lr, weight_decay, warmup_steps, ema_power,
+        mixed_precision, val_every, checkpoint_every, keep_checkpoints (the
+        last N kept; evaluation uses them), val_fraction, seed.
+    """
+
+    tactile: str = "vision"
+    camera: str | None = None
+    encoder: str = "small"
+    crop: float = 0.9
+    tactile_image_size: tuple[int, int] = (60, 80)
+    n_obs_steps: int = 2
+    horizon: int = 16
+    n_action_steps: int = 8
+    down_dims: tuple[int, ...] = (64, 128, 256)
+    num_train_timesteps: int = 100
+    num_inference_steps: int = 10
+
+    steps: int = 2000
+    batch_size: int = 64
+    lr: float = 3e-4
+    weight_decay: float = 1e-6
+    warmup_steps: int = 200
+    ema_power: float = 0.75
+    mixed_precision: str = "no"
+    val_every: int = 200
+    checkpoint_every: int = 200
+    keep_checkpoints: int = 10
+    val_fraction: float = 0.1
+    seed: int = 0
+
+    @classmethod
+    def quick(cls, tactile: str = "vision", **overrides) -> PolicyConfig:
+        return replace(cls(tactile=tactile), **overrides)
+
+    @classmethod
+    def paper(cls, tactile: str = "vision", **overrides) -> PolicyConfig:
+        base = cls(tactile=tactile, encoder="resnet18", tactile_image_size=(120, 160),
+                   down_dims=(256, 512, 1024), steps=100000, lr=1e-4, warmup_steps=500,
+                   mixed_precision="bf16", val_every=5000, checkpoint_every=5000)
+        return replace(base, **overrides)
+
+    @classmethod
+    def preset(cls, name: str, tactile: str, **overrides) -> PolicyConfig:
+        presets = {"quick": cls.quick, "paper": cls.paper}
+        if name not in presets:
+            raise ValueError(f"unknown preset {name!r}; choose one of {sorted(presets)}")
+        return presets[name](tactile, **overrides)
+
+    @property
+    def modality(self) -> str | None:
+        return TACTILE_CONFIGS[self.tactile][0]
+
+    @property
+    def source(self) -> str:
+        return TACTILE_CONFIGS[self.tactile][1]
+
+    def validate(self) -> None:
+        if self.tactile not in TACTILE_CONFIGS:
+            raise ValueError(f"--tactile must be one of {', '.join(TACTILE_CONFIGS)}, "
+                             f"got {self.tactile!r}")
+        if not 1 <= self.n_action_steps <= self.horizon:
+            raise ValueError("n_action_steps must be in 1..horizon")
+        if self.horizon % 2 ** (len(self.down_dims) - 1):
+            raise ValueError(f"horizon {self.horizon} must be divisible by "
+                             f"{2 ** (len(self.down_dims) - 1)} for down_dims {self.down_dims}")
+        if self.mixed_precision not in ("no", "bf16"):
+            raise ValueError("mixed_precision must be 'no' or 'bf16'")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict) -> PolicyConfig:
+        known = {f.name for f in fields(cls)}
+        unknown = set(data) - known
+        if unknown:
+            raise ValueError(f"unknown policy config field(s): {sorted(unknown)}")
+        values = dict(data)
+        for key in ("down_dims", "tactile_image_size"):
+            if key in values:
+                values[key] = tuple(values[key])
+        return cls(**values)

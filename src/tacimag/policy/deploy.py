@@ -1,0 +1,77 @@
+"""Running a trained policy on a robot (or the simulator): :class:`PolicyRunner`.
+
+``runner = PolicyRunner.load("runs/pih/ff_imag/seed0")``; per episode
+``runner.reset()``, then per control step ``action = runner.act(obs)``. An
+``*_imag`` or ``vision`` policy needs only the camera and proprioception: any
+``tactile_*`` key in ``obs`` is dropped before the policy sees it.
+
+Action chunking: with an empty queue the runner stacks the last ``n_obs_steps``
+observations (the first one repeated at the start of an episode), predicts
+``horizon`` actions starting at the current step and queues the first
+``n_action_steps``; each ``act`` pops one.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from tacimag.policy.model import DiffusionPolicy
+from tacimag.policy.pretrained import load_policy
+from tacimag.policy.tactile import strip_tactile
+
+
+class PolicyRunner:
+    def __init__(self, policy: DiffusionPolicy, seed: int = 0):
+        self.policy = policy.eval()
+        self.seed = seed
+        self.keys = policy.observation_keys
+        self.reset()
+
+    @classmethod
+    def load(cls, run_dir: str | Path, weights: str | Path | None = None, seed: int = 0
+             ) -> PolicyRunner:
+        return cls(load_policy(run_dir, weights), seed=seed)
+
+    def reset(self, seed: int | None = None) -> None:
+        if seed is not None:
+            self.seed = seed
+        self.history: deque = deque(maxlen=self.policy.config.n_obs_steps)
+        self.queue: deque = deque()
+        self.generator = torch.Generator().manual_seed(self.seed)
+        self.last_tactile = None  # what the policy saw at its last query (for videos)
+
+    def _observe(self, obs: dict) -> None:
+        obs = strip_tactile(obs, self.policy.tactile.reads)
+        missing = [k for k in self.keys if k not in obs]
+        if missing:
+            raise KeyError(f"observation lacks {missing} (the policy reads {list(self.keys)})")
+        step = {k: np.asarray(obs[k]) for k in self.keys}
+        for key, value in step.items():
+            if value.dtype != np.uint8 and not np.all(np.isfinite(value)):
+                raise ValueError(f"observation {key!r} contains NaN or inf")
+        if not self.history:
+            for _ in range(self.policy.config.n_obs_steps):
+                self.history.append(step)
+        else:
+            self.history.append(step)
+
+    def predict_chunk(self) -> np.ndarray:
+        """(horizon, A) actions from the current history (no queueing)."""
+        batch = {k: torch.as_tensor(np.stack([h[k] for h in self.history]))[None]
+                 for k in self.keys}
+        actions, tactile = self.policy.predict_actions(batch, generator=self.generator,
+                                                       return_tactile=True)
+        if tactile is not None:
+            self.last_tactile = tactile[0, -1].numpy()
+        return actions[0].numpy().astype(np.float32)
+
+    def act(self, obs: dict) -> np.ndarray:
+        self._observe(obs)
+        if not self.queue:
+            chunk = self.predict_chunk()
+            self.queue.extend(chunk[: self.policy.config.n_action_steps])
+        return np.clip(self.queue.popleft(), -1.0, 1.0)

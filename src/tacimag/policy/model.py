@@ -1,0 +1,215 @@
+"""The touch-informed Diffusion Policy (stage 2 of TacImag).
+
+One encoder per modality, features concatenated per observation step and
+flattened over the observation horizon into the global conditioning of a
+temporal 1-D U-Net (FiLM), which denoises a 16-step action sequence with
+DDPM (100 steps, noise prediction) at training and DDIM (10 steps) at
+inference::
+
+    camera (B, 2, H, W, 3) --crop--> image encoder ----------\\
+    tactile from the source (B, 2, ...) --> tactile encoder ----+--> (B, 2 * D) global cond
+    proprio (B, 2, d) --min-max to [-1, 1]---------------------/
+                                                                |
+    a_K ~ N(0, I) (B, 16, A) --> [ U-Net1D(a_k, k, cond) -> DDIM step ] x 10 --> actions
+
+Normalisation: actions and proprioception min-max to [-1, 1]; images
+[0, 255] -> [-1, 1]; TacFF per channel by the training data's mean and
+standard deviation. The tactile encoder depends only on the representation
+(TacFF: a small conv net on the 10 x 14 grid; TacRGB: the image encoder), so
+real and imagined inputs of one representation meet the same architecture.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from diffusers import DDIMScheduler, DDPMScheduler
+from torch import nn
+
+from tacimag.models.encoders import crop_images, make_image_encoder, uint8_to_unit
+from tacimag.models.unet1d import ConditionalUNet1D
+from tacimag.policy.config import PolicyConfig
+from tacimag.policy.tactile import TactileSource, strip_tactile
+
+
+@dataclass(frozen=True)
+class PolicySpec:
+    """What the policy was fitted to: keys, shapes, normalisation statistics."""
+
+    task: str
+    camera_key: str
+    camera_shape: tuple[int, int]
+    state_keys: tuple[str, ...]
+    state_min: tuple[float, ...]
+    state_max: tuple[float, ...]
+    action_dim: int
+    action_min: tuple[float, ...]
+    action_max: tuple[float, ...]
+    tactile_modality: str | None
+    tactile_shape: tuple[int, ...] | None
+    tactile_mean: tuple[float, ...] | None
+    tactile_std: tuple[float, ...] | None
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict) -> PolicySpec:
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})
+
+
+class ForceFieldEncoder(nn.Module):
+    """(B, 3, 10, 14) normalised TacFF -> (B, out_dim)."""
+
+    def __init__(self, out_dim: int = 64):
+        super().__init__()
+        self.net = nn.Sequential(
+            nn.Conv2d(3, 32, 3, padding=1), nn.GroupNorm(4, 32), nn.Mish(),
+            nn.Conv2d(32, 64, 3, stride=2, padding=1), nn.GroupNorm(8, 64), nn.Mish(),
+        )
+        self.proj = nn.Linear(64, out_dim)
+        self.out_dim = out_dim
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.proj(self.net(x).mean(dim=(2, 3)))
+
+
+def _minmax(x: torch.Tensor, low: torch.Tensor, high: torch.Tensor) -> torch.Tensor:
+    return 2.0 * (x - low) / (high - low) - 1.0
+
+
+class DiffusionPolicy(nn.Module):
+    """pi(actions | camera, tactile, proprio). See the module docstring."""
+
+    def __init__(self, config: PolicyConfig, spec: PolicySpec, tactile: TactileSource):
+        super().__init__()
+        config.validate()
+        if tactile.modality != spec.tactile_modality:
+            raise ValueError(f"tactile source gives {tactile.modality}, the policy was built "
+                             f"for {spec.tactile_modality}")
+        self.config, self.spec = config, spec
+        self.tactile = tactile  # a plain attribute: its model is not part of the policy
+        self.vision_encoder = make_image_encoder(config.encoder)
+        h, w = spec.camera_shape
+        self.crop = (max(8, int(round(h * config.crop))), max(8, int(round(w * config.crop))))
+        feature_dim = self.vision_encoder.out_dim + len(spec.state_min)
+        self.tactile_encoder = None
+        if spec.tactile_modality == "tacff":
+            self.tactile_encoder = ForceFieldEncoder()
+        elif spec.tactile_modality == "tacrgb":
+            self.tactile_encoder = make_image_encoder(config.encoder)
+        if self.tactile_encoder is not None:
+            feature_dim += self.tactile_encoder.out_dim
+        self.unet = ConditionalUNet1D(spec.action_dim, feature_dim * config.n_obs_steps,
+                                      down_dims=config.down_dims)
+
+        def buffer(name, values):
+            self.register_buffer(name, torch.tensor(values, dtype=torch.float32))
+
+        buffer("state_min", spec.state_min)
+        buffer("state_max", spec.state_max)
+        buffer("action_min", spec.action_min)
+        buffer("action_max", spec.action_max)
+        buffer("tactile_mean", spec.tactile_mean or (0.0,))
+        buffer("tactile_std", spec.tactile_std or (1.0,))
+        self.noise_scheduler = DDPMScheduler(
+            num_train_timesteps=config.num_train_timesteps, beta_schedule="squaredcos_cap_v2",
+            clip_sample=True, prediction_type="epsilon",
+        )
+        self.sampler = DDIMScheduler.from_config(self.noise_scheduler.config,
+                                                 set_alpha_to_one=True, steps_offset=0)
+
+    @property
+    def observation_keys(self) -> tuple[str, ...]:
+        """Keys the policy reads from an observation (the source's tactile key included)."""
+        return (self.spec.camera_key, *self.spec.state_keys, *self.tactile.reads)
+
+    # ------------------------------------------------------------ encoding
+    def encode(self, obs: dict, train: bool, generator: torch.Generator | None = None,
+               return_tactile: bool = False):
+        """obs: (B, T_obs, ...) tensors -> global conditioning (B, T_obs * D).
+
+        With ``return_tactile`` also the tactile input the source gave (B, T_obs, ...).
+        """
+        obs = strip_tactile(obs, self.tactile.reads)
+        camera = obs[self.spec.camera_key]
+        b, t = camera.shape[:2]
+        images = uint8_to_unit(camera.reshape(b * t, *camera.shape[2:]))
+        images = crop_images(images, self.crop, train=train, generator=generator)
+        features = [self.vision_encoder(images)]
+        given = self.tactile(obs, generator)
+        if given is not None:
+            tactile = given.reshape(b * t, *given.shape[2:])
+            if self.spec.tactile_modality == "tacff":
+                x = (tactile.float() - self.tactile_mean) / self.tactile_std
+                features.append(self.tactile_encoder(x.permute(0, 3, 1, 2)))
+            else:
+                x = uint8_to_unit(tactile)
+                x = F.interpolate(x, size=self.config.tactile_image_size, mode="bilinear",
+                                  align_corners=False, antialias=True)
+                features.append(self.tactile_encoder(x))
+        state = torch.cat([obs[k].reshape(b * t, -1).float() for k in self.spec.state_keys], -1)
+        features.append(_minmax(state, self.state_min, self.state_max).clamp(-1.5, 1.5))
+        cond = torch.cat(features, dim=-1).reshape(b, -1)
+        return (cond, given) if return_tactile else cond
+
+    # ------------------------------------------------------------ training
+    def compute_loss(self, batch: dict, generator: torch.Generator | None = None) -> torch.Tensor:
+        """batch: observation keys (B, T_obs, ...) and ``action`` (B, horizon, A)."""
+        cond = self.encode(batch, train=True, generator=generator)
+        actions = _minmax(batch["action"].float(), self.action_min, self.action_max)
+        noise = torch.randn(actions.shape, generator=generator)
+        steps = torch.randint(0, self.config.num_train_timesteps, (len(actions),),
+                              generator=generator)
+        noisy = self.noise_scheduler.add_noise(actions, noise, steps)
+        return F.mse_loss(self.unet(noisy, steps, cond).float(), noise)
+
+    # ------------------------------------------------------------ inference
+    @torch.no_grad()
+    def predict_actions(self, obs: dict, generator: torch.Generator | None = None,
+                        num_steps: int | None = None, return_tactile: bool = False):
+        """obs (B, T_obs, ...) -> the whole predicted sequence (B, horizon, A), env units.
+
+        With ``return_tactile`` also the tactile input the policy saw (or None).
+        """
+        cond, tactile = self.encode(obs, train=False, generator=generator, return_tactile=True)
+        self.sampler.set_timesteps(num_steps or self.config.num_inference_steps)
+        x = torch.randn((len(cond), self.config.horizon, self.spec.action_dim), generator=generator)
+        for k in self.sampler.timesteps:
+            x = self.sampler.step(self.unet(x, k, cond), k, x).prev_sample
+        span = self.action_max - self.action_min
+        actions = (x + 1.0) / 2.0 * span + self.action_min
+        return (actions, tactile) if return_tactile else actions
+
+
+def fit_policy_spec(task: str, camera_key: str, state_keys: tuple[str, ...],
+                    frames: dict[str, np.ndarray], modality: str | None,
+                    tactile: np.ndarray | None) -> PolicySpec:
+    """Normalisation statistics from the training frames."""
+    state = np.concatenate([frames[k].reshape(len(frames[k]), -1) for k in state_keys], 1)
+    actions = frames["action"]
+    a_min, a_max = actions.min(axis=0), actions.max(axis=0)
+    # a dimension the expert never moves keeps a unit range instead of dividing by ~0
+    flat = (a_max - a_min) < 1e-4
+    a_min, a_max = np.where(flat, a_min - 1.0, a_min), np.where(flat, a_max + 1.0, a_max)
+    s_min, s_max = state.min(axis=0), state.max(axis=0)
+    s_flat = (s_max - s_min) < 1e-6
+    s_min, s_max = np.where(s_flat, s_min - 1.0, s_min), np.where(s_flat, s_max + 1.0, s_max)
+    mean = std = shape = None
+    if modality is not None:
+        shape = tuple(int(v) for v in tactile.shape[1:])
+        if modality == "tacff":
+            flat_t = tactile.reshape(-1, tactile.shape[-1])
+            mean = tuple(float(v) for v in flat_t.mean(0))
+            std = tuple(float(v) for v in np.maximum(flat_t.std(0), 1e-6))
+    return PolicySpec(
+        task=task, camera_key=camera_key,
+        camera_shape=tuple(int(v) for v in frames[camera_key].shape[1:3]),
+        state_keys=tuple(state_keys), state_min=tuple(map(float, s_min)),
+        state_max=tuple(map(float, s_max)), action_dim=int(actions.shape[1]),
+        action_min=tuple(map(float, a_min)), action_max=tuple(map(float, a_max)),
+        tactile_modality=modality, tactile_shape=shape, tactile_mean=mean, tactile_std=std,
+    )

@@ -1,0 +1,100 @@
+"""Saving and loading a trained policy run.
+
+A run folder (``--out`` of ``train-policy``) holds ``config.json`` (policy
+config, spec, tactile configuration, the imagination model it was trained
+with and that model's weights hash, the data) and, per kept checkpoint,
+``checkpoints/step_<N>/policy.safetensors`` (EMA weights); the newest is also
+``policy.safetensors`` at the top. Loading an ``*_imag`` policy loads its
+imagination model and refuses one whose weights changed since training.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+
+from tacimag.imagination.pretrained import load_pretrained as load_imagination
+from tacimag.models.checkpoint import (
+    CheckpointError,
+    load_module_state,
+    read_json,
+    read_tensors,
+    write_json,
+    write_tensors,
+)
+from tacimag.policy.config import PolicyConfig
+from tacimag.policy.model import DiffusionPolicy, PolicySpec
+from tacimag.policy.tactile import ImaginedTactile, RealTactile, TactileSource
+
+KIND = "tacimag.policy"
+FORMAT_VERSION = 1
+
+
+def file_sha256(path: str | Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def make_tactile_source(config: PolicyConfig, imagination: str | None) -> TactileSource:
+    """The source for ``config.tactile``; ``*_imag`` needs the imagination model folder."""
+    if config.source == "none":
+        return TactileSource()
+    if config.source == "real":
+        return RealTactile(config.modality)
+    if imagination is None:
+        raise ValueError(f"--tactile {config.tactile} needs --imagination MODEL")
+    return ImaginedTactile(load_imagination(imagination, modality=config.modality))
+
+
+def save_policy(policy: DiffusionPolicy, folder: Path, step: int, extra: dict) -> None:
+    write_tensors(dict(policy.state_dict()), folder / "policy.safetensors")
+    write_json({"kind": KIND, "format_version": FORMAT_VERSION, "step": step,
+                "config": policy.config.to_dict(), "spec": policy.spec.to_dict(), **extra},
+               Path(extra["run_dir"]) / "config.json")
+
+
+def read_policy_config(run_dir: str | Path) -> dict:
+    run_dir = Path(run_dir)
+    if not run_dir.exists():
+        raise CheckpointError(f"{run_dir}: no such policy run folder")
+    meta = read_json(run_dir / "config.json")
+    if meta.get("kind") != KIND:
+        raise CheckpointError(f"{run_dir}: not a tacimag policy run (kind={meta.get('kind')!r})")
+    if meta.get("format_version") != FORMAT_VERSION:
+        raise CheckpointError(f"{run_dir}: unsupported format version {meta.get('format_version')}")
+    return meta
+
+
+def policy_checkpoints(run_dir: str | Path) -> list[Path]:
+    """Weights files of the kept checkpoints, oldest first."""
+    return sorted(Path(run_dir).glob("checkpoints/step_*/policy.safetensors"))
+
+
+def load_policy(run_dir: str | Path, weights: str | Path | None = None) -> DiffusionPolicy:
+    """Load a policy (newest weights unless ``weights`` names a checkpoint's file)."""
+    run_dir = Path(run_dir)
+    meta = read_policy_config(run_dir)
+    try:
+        config = PolicyConfig.from_dict(meta["config"])
+        spec = PolicySpec.from_dict(meta["spec"])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise CheckpointError(f"{run_dir}/config.json: malformed ({exc})") from None
+    imagination = meta.get("imagination")
+    if config.source == "imagined":
+        if not imagination:
+            raise CheckpointError(f"{run_dir}: an imagined-tactile policy without its model")
+        weights_file = Path(imagination["path"]) / "model.safetensors"
+        if not weights_file.is_file():
+            raise CheckpointError(f"{run_dir}: its imagination model {imagination['path']} "
+                                  "is missing")
+        if file_sha256(weights_file) != imagination["sha256"]:
+            raise CheckpointError(f"{run_dir}: the imagination model at {imagination['path']} "
+                                  "changed since this policy was trained")
+    source = make_tactile_source(config, imagination["path"] if imagination else None)
+    policy = DiffusionPolicy(config, spec, source)
+    path = Path(weights) if weights else run_dir / "policy.safetensors"
+    load_module_state(policy, read_tensors(path), "", str(path))
+    return policy.eval().requires_grad_(False)

@@ -1,0 +1,75 @@
+"""Tactile sources: where the policy's tactile input comes from.
+
+The policy is handed one source and never asks which it is. Each source says
+which observation keys it may read (:attr:`TactileSource.reads`); the policy
+drops every other ``tactile_*`` key *before* the source or any encoder sees the
+observation, so an imagined-tactile policy cannot read a real sensor even by
+mistake.
+
+Shapes: observations are dicts of tensors ``(B, T, ...)`` (T observation
+steps); a source returns tactile in dataset units, ``(B, T, *tactile_shape)``
+(TacFF float newtons; TacRGB uint8), or ``None``.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from tacimag.imagination.config import DATASET_KEY
+
+TACTILE_PREFIX = "tactile_"
+
+
+def strip_tactile(obs: dict, allowed: tuple[str, ...]) -> dict:
+    """``obs`` without the ``tactile_*`` keys that are not in ``allowed``."""
+    return {k: v for k, v in obs.items() if not k.startswith(TACTILE_PREFIX) or k in allowed}
+
+
+class TactileSource:
+    """No tactile input (the ``vision`` configuration)."""
+
+    modality: str | None = None
+    reads: tuple[str, ...] = ()
+
+    def __call__(self, obs: dict, generator: torch.Generator | None = None):
+        return None
+
+
+class RealTactile(TactileSource):
+    """The measured signal, from the dataset or the environment."""
+
+    def __init__(self, modality: str):
+        self.modality = modality
+        self.key = DATASET_KEY[modality]
+        self.reads = (self.key,)
+
+    def __call__(self, obs: dict, generator: torch.Generator | None = None):
+        if self.key not in obs:
+            raise KeyError(f"the {self.modality} policy needs {self.key!r} in its observations")
+        return obs[self.key]
+
+
+class ImaginedTactile(TactileSource):
+    """The frozen imagination model G_phi, run on every observation step.
+
+    EMA weights, eval mode, no gradients: its parameters never change.
+    """
+
+    reads = ()
+
+    def __init__(self, model, num_steps: int | None = None):
+        self.model = model.eval().requires_grad_(False)
+        self.modality = model.spec.modality
+        self.num_steps = num_steps
+
+    @torch.no_grad()
+    def __call__(self, obs: dict, generator: torch.Generator | None = None):
+        keys = self.model.required_keys
+        b, t = obs[keys[0]].shape[:2]
+        flat = {k: obs[k].reshape(b * t, *obs[k].shape[2:]) for k in keys}
+        cond = self.model.condition(flat, train=False)
+        x = self.model.sample(cond, self.num_steps, generator)
+        tactile = self.model.unnormalize_target(x)
+        if self.modality == "tacrgb":
+            tactile = tactile.round().to(torch.uint8)
+        return tactile.reshape(b, t, *tactile.shape[1:])

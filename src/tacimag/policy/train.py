@@ -1,0 +1,130 @@
+"""Training of the touch-informed policy: ``tacimag train-policy``.
+
+Load the episodes (split by episode), fit the normalisation, build the tactile
+source (none / real / the frozen imagination model, online) and the policy, and
+hand it to the shared loop (:func:`tacimag.models.training.run_training`).
+Each checkpoint exports the EMA weights to ``checkpoints/step_<N>/`` (the last
+``keep_checkpoints`` are kept for evaluation) and ``policy.safetensors``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from tacimag.data.frames import load_frames, split_episodes, state_keys
+from tacimag.data.sequences import SequenceSampler
+from tacimag.data.store import DatasetError, EpisodeStore
+from tacimag.imagination.config import DATASET_KEY
+from tacimag.models.checkpoint import CheckpointError, write_tensors
+from tacimag.models.training import TrainSettings, check_run_folder, run_training
+from tacimag.policy.config import PolicyConfig
+from tacimag.policy.model import DiffusionPolicy, fit_policy_spec
+from tacimag.policy.pretrained import file_sha256, make_tactile_source, save_policy
+
+
+def check_imagination_matches(source, store: EpisodeStore, camera: str) -> None:
+    model = source.model
+    spec = model.spec
+    if spec.task != store.attrs.get("task", spec.task):
+        raise CheckpointError(f"imagination model was trained on task {spec.task!r}, the data "
+                              f"is {store.attrs.get('task')!r}")
+    for key in model.required_keys:
+        if key not in store.keys():
+            raise CheckpointError(f"imagination model needs {key!r}, which {store.path} lacks")
+    shape = tuple(store.get(spec.camera_key).shape[1:3])
+    if shape != tuple(spec.camera_shape):
+        raise CheckpointError(f"imagination model expects {spec.camera_key} of "
+                              f"{tuple(spec.camera_shape)} px, the data holds {shape}")
+
+
+def train_policy(data: str, out: str, config: PolicyConfig, imagination: str | None = None,
+                 progress: bool = True) -> Path:
+    config.validate()
+    out_dir = Path(out)
+    imagination_meta = None
+    if config.source == "imagined":
+        if imagination is None:
+            raise ValueError(f"--tactile {config.tactile} needs --imagination MODEL")
+        imagination_meta = {"path": str(Path(imagination).resolve()),
+                            "sha256": file_sha256(Path(imagination) / "model.safetensors")}
+    identity = {"data": str(Path(data).resolve()), "config": config.to_dict(),
+                "imagination": imagination_meta}
+    check_run_folder(out_dir, identity)
+
+    store = EpisodeStore.open(data)
+    camera = config.camera or f"rgb_{store.attrs.get('camera', 'wrist')}"
+    if camera not in store.keys():
+        raise DatasetError(data, f"has no camera key {camera!r}")
+    keys_state = state_keys(store)
+    source = make_tactile_source(config, imagination)
+    if config.source == "imagined":
+        check_imagination_matches(source, store, camera)
+    tactile_key = DATASET_KEY[config.modality] if config.modality else None
+    if config.source == "real" and tactile_key not in store.keys():
+        raise DatasetError(data, f"has no {tactile_key!r} for --tactile {config.tactile}")
+    # the keys the policy's encoders and its tactile source read
+    obs_keys = [camera, *keys_state, *source.reads]
+    if config.source == "imagined":
+        obs_keys += [k for k in source.model.required_keys if k not in obs_keys]
+
+    train_ids, val_ids = split_episodes(len(store), config.val_fraction, config.seed)
+    all_ids = list(range(len(store)))
+    frames = load_frames(store, [*obs_keys, "action"], all_ids)
+    train_rows = np.isin(frames["episode"], train_ids)
+    fit_frames = {k: v[train_rows] for k, v in frames.items()}
+    tactile_values = None
+    if config.modality is not None:
+        if config.source == "real":
+            tactile_values = fit_frames[tactile_key]
+        else:  # statistics of what the policy will actually see: imagined tactile
+            sample = {k: torch.as_tensor(fit_frames[k][:: max(1, train_rows.sum() // 256)])
+                      for k in source.model.required_keys}
+            tactile_values = source({k: v[:, None] for k, v in sample.items()},
+                                    torch.Generator().manual_seed(config.seed))[:, 0].numpy()
+    spec = fit_policy_spec(store.attrs.get("task", "unknown"), camera, keys_state, fit_frames,
+                           config.modality, tactile_values)
+    policy = DiffusionPolicy(config, spec, source)
+
+    episode_ends = np.cumsum([len(store.episode(i, keys=["action"])["action"]) for i in all_ids])
+    data_arrays = {k: frames[k] for k in [*obs_keys, "action"]}
+    train_sampler = SequenceSampler(data_arrays, episode_ends, obs_keys, n_obs=config.n_obs_steps,
+                                    horizon=config.horizon, episodes=train_ids)
+    val_sampler = (SequenceSampler(data_arrays, episode_ends, obs_keys, n_obs=config.n_obs_steps,
+                                   horizon=config.horizon, episodes=val_ids) if val_ids else None)
+
+    def to_torch(batch: dict) -> dict:
+        return {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in batch.items()}
+
+    def sample_batch(rng: np.random.Generator) -> dict:
+        return to_torch(train_sampler.random_batch(rng, config.batch_size))
+
+    def validate(averaged: DiffusionPolicy) -> dict:
+        if val_sampler is None:
+            return {}
+        index = np.linspace(0, len(val_sampler) - 1, min(len(val_sampler), 256)).astype(int)
+        generator = torch.Generator().manual_seed(config.seed)
+        with torch.no_grad():
+            loss = averaged.compute_loss(to_torch(val_sampler.sample(index)), generator)
+        return {"val_loss": float(loss)}
+
+    extra = {"run_dir": str(out_dir), "tactile": config.tactile, "imagination": imagination_meta,
+             "data": {"path": str(Path(data).resolve()), "task": spec.task,
+                      "train_episodes": train_ids, "val_episodes": val_ids}}
+
+    def export(averaged: DiffusionPolicy, step: int, checkpoint: Path) -> None:
+        weights = dict(averaged.state_dict())
+        write_tensors(weights, checkpoint / "policy.safetensors")
+        save_policy(averaged, out_dir, step, extra)
+
+    settings = TrainSettings(
+        steps=config.steps, lr=config.lr, weight_decay=config.weight_decay,
+        warmup_steps=config.warmup_steps, ema_power=config.ema_power,
+        mixed_precision=config.mixed_precision, val_every=config.val_every,
+        checkpoint_every=config.checkpoint_every, keep_checkpoints=config.keep_checkpoints,
+        seed=config.seed,
+    )
+    return run_training(policy, out_dir, identity, settings, sample_batch, export, validate,
+                        desc=f"policy {config.tactile}", progress=progress)

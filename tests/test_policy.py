@@ -1,0 +1,205 @@
+"""Stage 2: the five sensing configurations, tactile isolation, chunking, checkpoints."""
+
+import numpy as np
+import pytest
+
+from tacimag.data.collect import collect
+from tacimag.evaluation.rollout import rollout, wilson_interval
+from tacimag.imagination.config import ImaginationConfig
+from tacimag.imagination.train import train_imagination
+from tacimag.models.checkpoint import CheckpointError
+from tacimag.policy.config import TACTILE_CONFIGS, PolicyConfig
+from tacimag.policy.deploy import PolicyRunner
+from tacimag.policy.pretrained import file_sha256, load_policy
+from tacimag.policy.train import train_policy
+from tacimag.sim import make
+
+TINY_IMAGINATION = dict(block_channels=(8, 16), steps=4, batch_size=4, val_every=4,
+                        checkpoint_every=4, warmup_steps=1, tacrgb_size=(16, 20),
+                        tacrgb_unshuffle=2)
+
+
+def tiny_policy(tactile, **kw):
+    base = dict(down_dims=(16, 32), horizon=16, steps=3, batch_size=4, val_every=3,
+                checkpoint_every=3, warmup_steps=1, tactile_image_size=(24, 32))
+    base.update(kw)
+    return PolicyConfig.quick(tactile, **base)
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    root = tmp_path_factory.mktemp("policy")
+    data = str(root / "pih.zarr")
+    collect("pih", 3, data, seed=0)
+    imagination = {}
+    for modality in ("tacff", "tacrgb"):
+        imagination[modality] = str(train_imagination(
+            data, str(root / f"imag-{modality}"),
+            ImaginationConfig.quick(modality, **TINY_IMAGINATION), progress=False))
+    return {"root": root, "data": data, "imagination": imagination}
+
+
+def imagination_for(world, tactile):
+    modality, source = TACTILE_CONFIGS[tactile]
+    return world["imagination"][modality] if source == "imagined" else None
+
+
+@pytest.fixture(scope="module")
+def runs(world):
+    out = {}
+    for tactile in TACTILE_CONFIGS:
+        out[tactile] = str(train_policy(world["data"], str(world["root"] / tactile),
+                                        tiny_policy(tactile), imagination_for(world, tactile),
+                                        progress=False))
+    return out
+
+
+@pytest.mark.parametrize("tactile", list(TACTILE_CONFIGS))
+def test_every_configuration_trains_and_completes_a_rollout(runs, tactile):
+    runner = PolicyRunner.load(runs[tactile])
+    env = make("pih", render_cameras=True)
+    result = rollout(runner, env, init_seed=123)
+    assert 1 <= result["steps"] <= env.max_episode_steps
+    assert isinstance(result["success"], bool)
+    env.close()
+
+
+def test_imagination_parameters_are_untouched_by_policy_training(world, tmp_path):
+    folder = world["imagination"]["tacff"]
+    before = file_sha256(f"{folder}/model.safetensors")
+    run = train_policy(world["data"], str(tmp_path / "iso"), tiny_policy("ff_imag", steps=4),
+                       folder, progress=False)
+    assert file_sha256(f"{folder}/model.safetensors") == before
+    policy = load_policy(run)
+    imagination = policy.tactile.model
+    assert not any(p.requires_grad for p in imagination.parameters())
+    # no imagination weight is part of the policy's own parameters
+    policy_params = {id(p) for p in policy.parameters()}
+    assert not any(id(p) in policy_params for p in imagination.parameters())
+
+
+class PoisonedTactileEnv:
+    """Wraps an env so that every tactile output is NaN."""
+
+    def __init__(self, env):
+        self.env = env
+        self.max_episode_steps = env.max_episode_steps
+
+    def _poison(self, obs):
+        return {k: (np.full_like(v, np.nan, dtype=np.float32) if k.startswith("tactile_") else v)
+                for k, v in obs.items()}
+
+    def reset(self, **kw):
+        obs, info = self.env.reset(**kw)
+        return self._poison(obs), info
+
+    def step(self, action):
+        obs, *rest = self.env.step(action)
+        return (self._poison(obs), *rest)
+
+
+@pytest.mark.parametrize("tactile", ["ff_imag", "rgb_imag", "vision"])
+def test_imagined_policy_never_reads_real_tactile(runs, tactile):
+    clean, poisoned = make("pih"), PoisonedTactileEnv(make("pih"))
+    actions = []
+    for env in (clean, poisoned):
+        runner = PolicyRunner.load(runs[tactile], seed=5)
+        obs, _ = env.reset(seed=9)
+        seq = []
+        for _ in range(10):
+            action = runner.act(obs)
+            seq.append(action)
+            obs, *_ = env.step(action)
+        actions.append(np.stack(seq))
+    assert np.all(np.isfinite(actions[1]))
+    np.testing.assert_array_equal(actions[0], actions[1])
+
+
+def test_real_tactile_policy_does_read_the_sensor(runs):
+    env = PoisonedTactileEnv(make("pih"))
+    runner = PolicyRunner.load(runs["ff_real"])
+    obs, _ = env.reset(seed=9)
+    with pytest.raises(ValueError, match="NaN"):
+        runner.act(obs)
+
+
+def test_action_chunking_executes_the_first_8_of_16_from_the_current_step(runs):
+    runner = PolicyRunner.load(runs["vision"])
+    calls = []
+
+    def fake_chunk():
+        calls.append(len(runner.history))
+        base = 10.0 * len(calls)
+        return np.stack([np.full(6, (base + i) / 100.0, np.float32) for i in range(16)])
+
+    runner.predict_chunk = fake_chunk
+    env = make("pih")
+    obs, _ = env.reset(seed=0)
+    executed = []
+    for _ in range(17):
+        executed.append(runner.act(obs)[0])
+        obs, *_ = env.step(np.zeros(6))
+    # queries at steps 0, 8, 16; each executes predicted actions 0..7 in order
+    assert len(calls) == 3
+    np.testing.assert_allclose(executed[:8], [(10 + i) / 100 for i in range(8)], rtol=1e-6)
+    np.testing.assert_allclose(executed[8:16], [(20 + i) / 100 for i in range(8)], rtol=1e-6)
+    assert executed[16] == pytest.approx(0.30)
+    assert calls[0] == 2  # the first observation is repeated to fill the history
+
+
+def test_checkpoint_round_trip_gives_the_same_actions(runs, tmp_path):
+    import shutil
+
+    copy = tmp_path / "copy"
+    shutil.copytree(runs["ff_real"], copy)
+    import json
+
+    cfg = json.loads((copy / "config.json").read_text())
+    cfg["run_dir"] = str(copy)
+    (copy / "config.json").write_text(json.dumps(cfg))
+    env = make("pih")
+    obs, _ = env.reset(seed=3)
+    a = PolicyRunner.load(runs["ff_real"], seed=1).act(obs)
+    b = PolicyRunner.load(copy, seed=1).act(obs)
+    np.testing.assert_array_equal(a, b)
+
+
+def test_mismatched_checkpoints_are_refused(world, runs, tmp_path):
+    with pytest.raises(CheckpointError, match="tacff|tacrgb"):
+        train_policy(world["data"], str(tmp_path / "wrong"), tiny_policy("ff_imag"),
+                     world["imagination"]["tacrgb"], progress=False)
+    # an imagination model trained on another task
+    other = str(tmp_path / "sorting.zarr")
+    collect("sorting", 1, other, seed=0)
+    with pytest.raises(CheckpointError):
+        train_policy(other, str(tmp_path / "other"), tiny_policy("ff_imag"),
+                     world["imagination"]["tacff"], progress=False)
+    # a policy whose imagination model changed after training
+    import shutil
+
+    imag = tmp_path / "imag-copy"
+    shutil.copytree(world["imagination"]["tacff"], imag)
+    run = train_policy(world["data"], str(tmp_path / "changed"), tiny_policy("ff_imag"),
+                       str(imag), progress=False)
+    weights = imag / "model.safetensors"
+    from safetensors.torch import load_file, save_file
+
+    tensors = load_file(str(weights))
+    name = next(iter(tensors))
+    tensors[name] = tensors[name] + 1.0
+    save_file(tensors, str(weights))
+    with pytest.raises(CheckpointError, match="changed"):
+        load_policy(run)
+
+
+def test_wilson_interval_known_values():
+    low, high = wilson_interval(5, 10)
+    assert low == pytest.approx(0.2366, abs=1e-3) and high == pytest.approx(0.7634, abs=1e-3)
+    low, high = wilson_interval(0, 20)
+    assert low == 0.0 and high == pytest.approx(0.1611, abs=1e-3)
+
+
+def test_unknown_tactile_configuration_is_refused():
+    with pytest.raises(ValueError, match="--tactile"):
+        PolicyConfig.quick("touch").validate()
+
