@@ -118,6 +118,13 @@ def cmd_bench(args) -> int:
         rows = bench_imagination(presets=presets)
         print(json.dumps(rows, indent=2) if args.json else format_bench_imagination(rows))
         return 0
+    if args.what == "policy":
+        from tacimag.policy.bench import bench_policy, format_bench_policy
+
+        presets = ("quick", "paper") if args.preset == "all" else (args.preset,)
+        rows = bench_policy(presets=presets)
+        print(json.dumps(rows, indent=2) if args.json else format_bench_policy(rows))
+        return 0
     raise ValueError(f"unknown benchmark {args.what!r}")
 
 
@@ -151,25 +158,61 @@ def cmd_eval_imagination(args) -> int:
     return 0
 
 
+def _csv(text: str) -> list[str]:
+    return [part.strip() for part in text.split(",") if part.strip()]
+
+
+def cmd_study(args) -> int:
+    from tacimag.evaluation.study import (
+        StudySettings,
+        build_plan,
+        finished_units,
+        format_plan,
+        plan_json,
+        run_study,
+    )
+
+    tasks, tactile = _csv(args.tasks), _csv(args.tactile)
+    seeds = [int(s) for s in _csv(args.seeds)]
+    settings = StudySettings.preset(args.size) if args.size else None
+    units = build_plan(args.out, tasks, tactile, seeds, args.preset, settings)
+    if args.plan_out:
+        from tacimag.models.checkpoint import write_json
+
+        write_json(plan_json(units), args.plan_out)
+        print(f"wrote the plan ({len(units)} units) to {args.plan_out}")
+    if args.dry_run:
+        print(format_plan(units, finished_units(Path(args.out), units)))
+        return 0
+    if args.plan_out:
+        return 0
+    root = run_study(args.out, tasks, tactile, seeds, args.preset, jobs=args.jobs,
+                     settings=settings)
+    print(f"report: {root / 'report.html'}")
+    return 0
+
+
+def cmd_report(args) -> int:
+    from tacimag.evaluation.report import format_report_summary, write_report
+
+    write_report(args.study)
+    print(format_report_summary(args.study))
+    return 0
+
+
 def cmd_demo(args) -> int:
-    """For now: a few expert demonstrations of pih and a preview video."""
-    from tqdm import tqdm
+    """The main job: a small study (pih; vision, ff_real, ff_imag) and its report."""
+    import time
 
-    from tacimag.data.collect import collect, expert_success_rate
-    from tacimag.evaluation.video import render_episode
+    from tacimag.evaluation.study import StudySettings, run_study
 
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    data = out / f"{args.task}.zarr"
-    with tqdm(total=args.episodes, desc=f"collect {args.task}", unit="ep") as bar:
-        # the demo owns its folder: rerunning it regenerates the same files
-        store = collect(args.task, args.episodes, str(data), seed=0, workers=args.workers,
-                        mode="overwrite" if data.exists() else "x", progress=bar.update)
-    video = render_episode(store.episode(0), out / f"{args.task}_episode0.mp4", overwrite=True)
-    rate = expert_success_rate(store)
-    print(f"dataset: {data} ({len(store)} episodes, {store.n_steps} steps, "
-          f"expert success {rate:.0%})")
-    print(f"preview: {video}")
+    size = "tiny" if args.quick else "quick"
+    out = args.out or f"runs/demo{'-quick' if args.quick else ''}"
+    started = time.time()
+    root = run_study(out, ["pih"], ["vision", "ff_real", "ff_imag"], [0], preset="quick",
+                     jobs=1, settings=StudySettings.preset(size))
+    print(f"demo finished in {(time.time() - started) / 60:.1f} min")
+    print(f"report: {(root / 'report.html').resolve()}")
     return 0
 
 
@@ -178,8 +221,11 @@ def cmd_train_policy(args) -> int:
     from tacimag.policy.train import train_policy
 
     overrides = {k: v for k, v in (("steps", args.steps), ("seed", args.seed),
-                                   ("batch_size", args.batch_size), ("camera", args.camera))
+                                   ("batch_size", args.batch_size), ("camera", args.camera),
+                                   ("checkpoint_every", args.checkpoint_every))
                  if v is not None}
+    if args.checkpoint_every is not None:
+        overrides["val_every"] = args.checkpoint_every
     config = PolicyConfig.preset(args.preset, args.tactile, **overrides)
     out = train_policy(args.data, args.out, config, imagination=args.imagination)
     print(f"policy run: {out}")
@@ -270,6 +316,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int)
     p.add_argument("--batch-size", type=int)
     p.add_argument("--camera")
+    p.add_argument("--checkpoint-every", type=int, help="steps between kept checkpoints")
     p.set_defaults(func=cmd_train_policy)
 
     p = sub.add_parser("evaluate", help="closed-loop rollouts of a policy run's last checkpoints")
@@ -282,18 +329,34 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_evaluate)
 
     p = sub.add_parser("bench", help="benchmarks")
-    p.add_argument("what", choices=["sim", "imagination"])
+    p.add_argument("what", choices=["sim", "imagination", "policy"])
     p.add_argument("--task", default="pih")
     p.add_argument("--preset", default="quick", choices=["quick", "paper", "all"])
     p.add_argument("--steps", type=int, default=400)
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_bench)
 
-    p = sub.add_parser("demo", help="the main job (for now: collect a few demos, render a preview)")
-    p.add_argument("--task", default="pih")
-    p.add_argument("--episodes", type=int, default=5)
-    p.add_argument("--workers", type=int, default=2)
-    p.add_argument("--out", default="runs/demo")
+    p = sub.add_parser("study", help="the paper's experiment end to end: collect, stage 1, "
+                                     "stage 2, evaluate, report")
+    p.add_argument("--tasks", default="pih,sorting")
+    p.add_argument("--tactile", default="vision,rgb_real,ff_real,rgb_imag,ff_imag")
+    p.add_argument("--seeds", default="0,1,2")
+    p.add_argument("--preset", default="quick", choices=["quick", "paper"])
+    p.add_argument("--size", choices=["tiny", "quick", "paper"],
+                   help="episode/step/evaluation counts (default: the preset's)")
+    p.add_argument("--out", required=True)
+    p.add_argument("--jobs", type=int, default=1, help="independent units run side by side")
+    p.add_argument("--dry-run", action="store_true", help="print the plan and what is done")
+    p.add_argument("--plan-out", help="write the plan (units, dependencies, commands) as JSON")
+    p.set_defaults(func=cmd_study)
+
+    p = sub.add_parser("report", help="write report.md and report.html of a study")
+    p.add_argument("--study", required=True)
+    p.set_defaults(func=cmd_report)
+
+    p = sub.add_parser("demo", help="the main job: a small study on pih and its report")
+    p.add_argument("--quick", action="store_true", help="a ~2-minute smoke version")
+    p.add_argument("--out", help="study folder (default runs/demo or runs/demo-quick)")
     p.set_defaults(func=cmd_demo)
     return parser
 

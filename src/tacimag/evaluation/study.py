@@ -1,0 +1,269 @@
+"""``tacimag study``: the paper's experiment end to end, as a plan of units.
+
+Each unit is one ``tacimag`` command: collect the demonstrations of a task,
+train and score stage 1 per task and representation, train stage 2 per task
+x configuration x seed, evaluate each policy, write the report. Units form a
+dependency graph; ``--dry-run`` prints it, ``--plan-out jobs.json`` writes it
+for a cluster scheduler, ``--jobs N`` runs independent units side by side.
+
+Resumable: a finished unit leaves ``units/<id>.json`` holding a hash of its
+command and of its dependencies' hashes. A rerun skips units whose hash
+matches and redoes a unit whose inputs or configuration changed (and every unit
+downstream of it); killing a study loses at most the units in progress, and
+the commands themselves resume (collection appends, training resumes from its
+last checkpoint).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import platform
+import shutil
+import subprocess
+import sys
+import time
+from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
+from dataclasses import asdict, dataclass, field
+from datetime import datetime, timezone
+from pathlib import Path
+
+from tacimag.policy.config import TACTILE_CONFIGS
+
+
+@dataclass(frozen=True)
+class StudySettings:
+    """Sizes of one study (the ``quick`` preset fits a 2-core CPU)."""
+
+    episodes: int = 50
+    imagination_steps: int = 1500
+    policy_steps: int = 800
+    policy_batch_size: int = 32
+    checkpoint_every: int = 100
+    eval_checkpoints: int = 3
+    eval_inits: int = 20
+    workers: int = 2
+    videos: int = 1
+
+    @classmethod
+    def preset(cls, name: str) -> StudySettings:
+        presets = {
+            "quick": cls(),
+            "paper": cls(episodes=100, imagination_steps=50000, policy_steps=100000,
+                         checkpoint_every=5000, eval_checkpoints=10, eval_inits=50, workers=8,
+                         videos=2),
+            # a few minutes, for a first look and for tests
+            "tiny": cls(episodes=3, imagination_steps=20, policy_steps=20, policy_batch_size=8,
+                        checkpoint_every=10, eval_checkpoints=2, eval_inits=2, workers=1,
+                        videos=1),
+        }
+        if name not in presets:
+            raise ValueError(f"unknown study preset {name!r}; choose one of {sorted(presets)}")
+        return presets[name]
+
+
+@dataclass
+class Unit:
+    id: str
+    kind: str
+    command: list[str]
+    deps: list[str] = field(default_factory=list)
+    output: str = ""  # folder or file the unit owns (cleared when it is redone)
+
+
+def _tacimag() -> list[str]:
+    return [sys.executable, "-m", "tacimag.cli"]
+
+
+def build_plan(out: str, tasks: list[str], tactile: list[str], seeds: list[int],
+               preset: str = "quick", settings: StudySettings | None = None) -> list[Unit]:
+    """The units of a study, in a valid execution order."""
+    from tacimag.sim import TASKS
+
+    s = settings or StudySettings.preset("quick" if preset == "paper" else preset)
+    model_preset = "paper" if preset == "paper" else "quick"
+    for task in tasks:
+        if task not in TASKS:
+            raise ValueError(f"unknown task {task!r}; available: {', '.join(sorted(TASKS))}")
+    for name in tactile:
+        if name not in TACTILE_CONFIGS:
+            raise ValueError(f"unknown configuration {name!r}; choose from "
+                             f"{', '.join(TACTILE_CONFIGS)}")
+    root = Path(out)
+    units: list[Unit] = []
+    for task in tasks:
+        data = str(root / "data" / f"{task}.zarr")
+        units.append(Unit(f"collect:{task}", "collect", [
+            "collect", "--task", task, "--episodes", str(s.episodes), "--out", data,
+            "--seed", "0", "--workers", str(s.workers), "--append", "--preset", model_preset],
+            output=data))
+        modalities = sorted({TACTILE_CONFIGS[t][0] for t in tactile
+                             if TACTILE_CONFIGS[t][1] == "imagined"})
+        # fidelity is reported for every representation the study uses
+        modalities = sorted(set(modalities) | {TACTILE_CONFIGS[t][0] for t in tactile
+                                               if TACTILE_CONFIGS[t][0]})
+        for modality in modalities:
+            model = str(root / task / f"imag-{modality}")
+            units.append(Unit(f"imagination:{task}:{modality}", "imagination", [
+                "train-imagination", "--data", data, "--modality", modality, "--out", model,
+                "--preset", model_preset, "--steps", str(s.imagination_steps)],
+                deps=[f"collect:{task}"], output=model))
+            units.append(Unit(f"eval-imagination:{task}:{modality}", "eval-imagination", [
+                "eval-imagination", "--model", model, "--data", data, "--max-frames", "600"],
+                deps=[f"imagination:{task}:{modality}"]))
+        for name in tactile:
+            modality, source = TACTILE_CONFIGS[name]
+            for seed in seeds:
+                run = str(root / task / name / f"seed{seed}")
+                command = ["train-policy", "--data", data, "--tactile", name, "--out", run,
+                           "--preset", model_preset, "--steps", str(s.policy_steps),
+                           "--seed", str(seed), "--batch-size", str(s.policy_batch_size),
+                           "--checkpoint-every", str(s.checkpoint_every)]
+                deps = [f"collect:{task}"]
+                if source == "imagined":
+                    command += ["--imagination", str(root / task / f"imag-{modality}")]
+                    deps.append(f"imagination:{task}:{modality}")
+                units.append(Unit(f"policy:{task}:{name}:seed{seed}", "policy", command,
+                                  deps=deps, output=run))
+                units.append(Unit(f"evaluate:{task}:{name}:seed{seed}", "evaluate", [
+                    "evaluate", "--run", run, "--checkpoints", str(s.eval_checkpoints),
+                    "--inits", str(s.eval_inits), "--workers", str(s.workers),
+                    "--videos", str(s.videos)], deps=[f"policy:{task}:{name}:seed{seed}"]))
+    units.append(Unit("report", "report", ["report", "--study", str(root)],
+                      deps=[u.id for u in units if u.kind in ("evaluate", "eval-imagination")]))
+    return units
+
+
+def unit_hashes(units: list[Unit]) -> dict[str, str]:
+    """Hash of each unit's command and of its dependencies' hashes."""
+    hashes: dict[str, str] = {}
+    for unit in units:
+        text = json.dumps([unit.command, [hashes[d] for d in unit.deps]])
+        hashes[unit.id] = hashlib.sha256(text.encode()).hexdigest()[:16]
+    return hashes
+
+
+def plan_json(units: list[Unit]) -> dict:
+    hashes = unit_hashes(units)
+    return {"units": [{**asdict(u), "hash": hashes[u.id],
+                       "shell": " ".join(["tacimag", *u.command])} for u in units]}
+
+
+def format_plan(units: list[Unit], done: set[str] | None = None) -> str:
+    done = done or set()
+    lines = []
+    for u in units:
+        state = "done" if u.id in done else "todo"
+        deps = f"  (after {', '.join(u.deps)})" if u.deps and u.kind != "report" else ""
+        if u.kind == "report":
+            deps = f"  (after all {len(u.deps)} evaluations)"
+        lines.append(f"[{state}] {u.id}{deps}\n        tacimag {' '.join(u.command)}")
+    return "\n".join(lines)
+
+
+def _marker(root: Path, unit_id: str) -> Path:
+    return root / "units" / (unit_id.replace(":", "__") + ".json")
+
+
+def finished_units(root: Path, units: list[Unit]) -> set[str]:
+    """Units whose marker matches their current hash."""
+    hashes = unit_hashes(units)
+    done = set()
+    for unit in units:
+        marker = _marker(root, unit.id)
+        if marker.is_file():
+            try:
+                if json.loads(marker.read_text()).get("hash") == hashes[unit.id]:
+                    done.add(unit.id)
+            except json.JSONDecodeError:
+                pass
+    return done
+
+
+def _now() -> str:
+    return datetime.now(timezone.utc).isoformat(timespec="seconds")
+
+
+def _run_unit(root: Path, unit: Unit, unit_hash: str, log, threads: int | None = None) -> None:
+    marker = _marker(root, unit.id)
+    if marker.exists():  # stale: its inputs or configuration changed
+        marker.unlink()
+        if unit.output and Path(unit.output).exists() and unit.kind in ("imagination", "policy"):
+            # the command refuses a folder trained with other settings: start it afresh
+            shutil.rmtree(unit.output)
+    started, t0 = _now(), time.time()
+    log_file = root / "logs" / (unit.id.replace(":", "__") + ".log")
+    log_file.parent.mkdir(parents=True, exist_ok=True)
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    if threads is not None:
+        # units side by side: oversubscribed torch threads slow every unit ~10x on a CPU
+        env["OMP_NUM_THREADS"] = str(threads)
+    with open(log_file, "a") as f:
+        proc = subprocess.run([*_tacimag(), *unit.command], stdout=f, stderr=subprocess.STDOUT,
+                              env=env)
+    if proc.returncode != 0:
+        tail = log_file.read_text().strip().splitlines()[-1:] or ["(no output)"]
+        raise RuntimeError(f"study unit {unit.id} failed (exit {proc.returncode}): {tail[0]} "
+                           f"-- see {log_file}")
+    marker.parent.mkdir(parents=True, exist_ok=True)
+    marker.write_text(json.dumps({"id": unit.id, "kind": unit.kind, "command": unit.command,
+                                  "hash": unit_hash, "started": started, "finished": _now(),
+                                  "duration_s": time.time() - t0}, indent=2))
+    log(f"done  {unit.id}  ({time.time() - t0:.0f} s)")
+
+
+def _versions() -> dict:
+    import mujoco
+    import torch
+
+    import tacimag
+
+    return {"tacimag": tacimag.__version__, "torch": torch.__version__,
+            "mujoco": mujoco.__version__, "python": platform.python_version()}
+
+
+def run_study(out: str, tasks: list[str], tactile: list[str], seeds: list[int],
+              preset: str = "quick", jobs: int = 1, settings: StudySettings | None = None,
+              log=print) -> Path:
+    root = Path(out)
+    units = build_plan(out, tasks, tactile, seeds, preset, settings)
+    hashes = unit_hashes(units)
+    s = settings or StudySettings.preset("quick" if preset == "paper" else preset)
+    root.mkdir(parents=True, exist_ok=True)
+    study_file = root / "study.json"
+    info = {"tasks": tasks, "tactile": tactile, "seeds": seeds, "preset": preset,
+            "settings": asdict(s), "versions": _versions(),
+            "machine": f"{platform.machine()}, {os.cpu_count()} cores, {platform.platform()}",
+            "started": _now(), "finished": None}
+    study_file.write_text(json.dumps(info, indent=2))
+    done = finished_units(root, units)
+    # a unit downstream of one that must run is not done either
+    for unit in units:
+        if any(d not in done for d in unit.deps):
+            done.discard(unit.id)
+    todo = [u for u in units if u.id not in done]
+    log(f"study {root}: {len(units)} units, {len(units) - len(todo)} already done, "
+        f"{len(todo)} to run")
+    pending = {u.id: u for u in todo}
+    running: dict = {}
+    with ThreadPoolExecutor(max_workers=max(1, jobs)) as pool:
+        while pending or running:
+            ready = [u for u in pending.values()
+                     if all(d in done for d in u.deps)][: max(1, jobs) - len(running)]
+            for unit in ready:
+                log(f"start {unit.id}")
+                threads = max(1, (os.cpu_count() or 1) // jobs) if jobs > 1 else None
+                running[pool.submit(_run_unit, root, unit, hashes[unit.id], log,
+                                    threads)] = unit.id
+                pending.pop(unit.id)
+            if not running:
+                raise RuntimeError("study plan has unsatisfiable dependencies")
+            finished, _ = wait(running, return_when=FIRST_COMPLETED)
+            for future in finished:
+                unit_id = running.pop(future)
+                future.result()  # re-raises a failed unit
+                done.add(unit_id)
+    info["finished"] = _now()
+    study_file.write_text(json.dumps(info, indent=2))
+    return root

@@ -1,0 +1,96 @@
+"""A tiny study end to end: killed mid-way, resumed without redoing finished units."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from tacimag.cli import main
+from tacimag.evaluation.study import StudySettings, build_plan, finished_units, unit_hashes
+
+TASKS, TACTILE, SEEDS = ["pih"], ["vision", "ff_imag"], [0]
+ARGS = ["--tasks", "pih", "--tactile", "vision,ff_imag", "--seeds", "0", "--size", "tiny"]
+
+
+def markers(root: Path) -> dict[str, dict]:
+    return {json.loads(p.read_text())["id"]: json.loads(p.read_text())
+            for p in (root / "units").glob("*.json")}
+
+
+@pytest.mark.slow
+def test_tiny_study_survives_a_kill_and_completes(tmp_path, capsys):
+    root = tmp_path / "study"
+    cmd = [sys.executable, "-m", "tacimag.cli", "study", *ARGS, "--out", str(root)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            start_new_session=True)
+    deadline = time.time() + 240
+    while time.time() < deadline and proc.poll() is None:
+        if "imagination:pih:tacff" in markers(root) if (root / "units").exists() else False:
+            break
+        time.sleep(0.5)
+    # kill the whole process group mid-study (the running unit dies with it)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    before = markers(root)
+    assert "collect:pih" in before and "imagination:pih:tacff" in before
+    assert "report" not in before
+
+    code = main(["study", *ARGS, "--out", str(root)])
+    assert code == 0
+    after = markers(root)
+    # finished units were not redone
+    for unit_id, marker in before.items():
+        assert after[unit_id]["finished"] == marker["finished"], unit_id
+    units = build_plan(str(root), TASKS, TACTILE, SEEDS, "quick", StudySettings.preset("tiny"))
+    assert set(after) == {u.id for u in units}
+
+    # the dry run lists the same units the run executed, all done now
+    capsys.readouterr()
+    assert main(["study", *ARGS, "--out", str(root), "--dry-run"]) == 0
+    listed = [line.split("] ", 1)[1].split("  (")[0] for line in
+              capsys.readouterr().out.splitlines() if line.startswith("[")]
+    assert listed == [u.id for u in units]
+    assert finished_units(root, units) == set(listed)
+
+    # the report has its tables and pictures
+    md = (root / "report.md").read_text()
+    assert "vision" in md and "ff_imag" in md
+    html = (root / "report.html").read_text()
+    assert "<table" in html and "data:image/png;base64" in html
+    for run in ("vision", "ff_imag"):
+        report = json.loads((root / "pih" / run / "seed0" / "eval.json").read_text())
+        assert report["n_rollouts"] == 4
+
+
+def test_changed_settings_change_the_hashes_downstream(tmp_path):
+    tiny = StudySettings.preset("tiny")
+    a = unit_hashes(build_plan(str(tmp_path), TASKS, TACTILE, SEEDS, "quick", tiny))
+    more = StudySettings(**{**tiny.__dict__, "imagination_steps": tiny.imagination_steps + 1})
+    b = unit_hashes(build_plan(str(tmp_path), TASKS, TACTILE, SEEDS, "quick", more))
+    assert a["collect:pih"] == b["collect:pih"]
+    assert a["policy:pih:vision:seed0"] == b["policy:pih:vision:seed0"]
+    for changed in ("imagination:pih:tacff", "policy:pih:ff_imag:seed0",
+                    "evaluate:pih:ff_imag:seed0", "report"):
+        assert a[changed] != b[changed], changed
+
+
+def test_plan_out_writes_every_unit_with_its_command(tmp_path, capsys):
+    plan = tmp_path / "jobs.json"
+    assert main(["study", *ARGS, "--out", str(tmp_path / "s"), "--plan-out", str(plan)]) == 0
+    jobs = json.loads(plan.read_text())["units"]
+    ids = [j["id"] for j in jobs]
+    assert ids[0] == "collect:pih" and ids[-1] == "report"
+    for job in jobs:
+        assert job["shell"].startswith("tacimag ") and all(d in ids for d in job["deps"])
+    assert not (tmp_path / "s").exists()  # planning runs nothing
+
+
+def test_unknown_configuration_is_one_error_line(tmp_path, capsys):
+    code = main(["study", "--tasks", "pih", "--tactile", "touch", "--out", str(tmp_path / "s")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "touch" in err[0]
