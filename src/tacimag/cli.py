@@ -47,7 +47,7 @@ def cmd_collect(args) -> int:
         raise ValueError("--overwrite and --append exclude each other")
     mode = "overwrite" if args.overwrite else "append" if args.append else "x"
     total = args.episodes
-    if mode == "append":
+    if mode == "append" and Path(args.out).exists():
         from tacimag.data import EpisodeStore
 
         total = max(0, total - len(EpisodeStore.open(args.out)))

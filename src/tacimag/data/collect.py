@@ -20,6 +20,7 @@ from __future__ import annotations
 import multiprocessing as mp
 from collections.abc import Callable, Iterator
 from dataclasses import asdict
+from pathlib import Path
 
 import numpy as np
 
@@ -125,6 +126,8 @@ def collect(task: str, episodes: int, out: str, seed: int = 0, workers: int = 1,
     config = SimConfig.preset(preset, **overrides)
     config.validate()
     attrs = dataset_attrs(task, config, seed)
+    if mode == "append" and not Path(out).exists():
+        mode = "x"  # nothing to continue: start the store
     if mode == "append":
         # continue a previous collection: same configuration, seeds after the last one
         previous = EpisodeStore.open(out)

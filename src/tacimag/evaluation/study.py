@@ -55,7 +55,7 @@ class StudySettings:
                          videos=2),
             # a few minutes, for a first look and for tests
             "tiny": cls(episodes=3, imagination_steps=20, policy_steps=20, policy_batch_size=8,
-                        checkpoint_every=10, eval_checkpoints=2, eval_inits=2, workers=1,
+                        checkpoint_every=10, eval_checkpoints=1, eval_inits=2, workers=2,
                         videos=1),
         }
         if name not in presets:

@@ -106,7 +106,7 @@ def build_mjcf(config: SimConfig, task: TaskScene) -> str:
   <statistic extent="1" center="0 0 0.1"/>
   <visual>
     <map znear="0.001" zfar="3"/>
-    <quality shadowsize="0"/>
+    <quality shadowsize="0" numslices="16" numstacks="16"/>
     <global offwidth="{max(config.camera_width, config.tactile_width, 64)}"
             offheight="{max(config.camera_height, config.tactile_height, 64)}"/>
     <headlight ambient="0.35 0.35 0.35" diffuse="0.5 0.5 0.5" specular="0.1 0.1 0.1"/>

@@ -82,7 +82,12 @@ CARRY_Z = 0.070  # gear centre while carried: its bottom 25 mm above the shaft t
 
 
 def contact_force_between(env, geoms_a: np.ndarray, geoms_b: np.ndarray) -> float:
-    """Total normal force (N) of the contacts between any geom of ``a`` and of ``b``."""
+    """Total normal force (N) of the contacts between any geom of ``a`` and of ``b``.
+
+    The gear's checks need geom sets (a pad, the shaft, the fixed gear: each
+    shares its body with other geoms); for whole bodies use
+    ``env.body_contact_force``.
+    """
     d = env.data
     total = 0.0
     if d.ncon == 0:

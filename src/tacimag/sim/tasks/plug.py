@@ -36,6 +36,10 @@ socket's yaw and approaches with a 2.5-4 mm lateral error in a random direction
 (about ten times the clearance, so the pins land on the socket's face), descends
 until the physics reports plug-socket contact, then lifts 1.5 mm, moves onto the
 true axis (within 0.1 mm) and inserts, servoing the pins onto the holes.
+
+Like ``usb``, this is an :class:`~tacimag.sim.tasks.base.InsertionTask` with an
+:class:`~tacimag.sim.tasks.base.InsertionExpert`: only the geometry and the
+tolerances are this module's.
 """
 
 from __future__ import annotations

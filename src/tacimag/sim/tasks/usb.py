@@ -35,6 +35,11 @@ yaw and approaches with a 2.5-4 mm lateral error in a random direction (ten
 times the clearance, so the shell lands on the port's rim), descends until the
 physics reports plug-port contact, then lifts 1.5 mm, moves onto the true port
 axis (within 0.1 mm) and inserts, servoing the shell's tip onto the axis.
+
+The reset, the success test and the expert are the ones ``plug`` uses too
+(:class:`~tacimag.sim.tasks.base.InsertionTask`,
+:class:`~tacimag.sim.tasks.base.InsertionExpert`); this module sets the
+geometry and the tolerances.
 """
 
 from __future__ import annotations
