@@ -25,6 +25,21 @@ if [ -n "$missing" ]; then
   fi
 fi
 
+# Optional: a headless browser for the report test (tests/test_report.py skips without it).
+# Its failure never fails the set-up; TACIMAG_NO_BROWSER=1 skips it.
+if [ "${TACIMAG_NO_BROWSER:-0}" != "1" ] && [ ! -x /usr/bin/chromium ] \
+   && command -v dpkg >/dev/null 2>&1; then
+  if [ "$(id -u)" = "0" ] && command -v apt-get >/dev/null 2>&1; then
+    echo "setup: installing chromium (headless browser for the report test)"
+    { apt-get update -qq >/dev/null \
+      && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null; } \
+      || echo "setup: warning: could not install chromium; the report's browser test will skip" >&2
+  else
+    echo "setup: note: no /usr/bin/chromium (sudo apt-get install chromium) for the report's" \
+         "browser test; it skips without it" >&2
+  fi
+fi
+
 stamp=.venv/.tacimag-setup
 want=$(cat pyproject.toml constraints.txt scripts/setup.sh | sha256sum | cut -d' ' -f1)
 if [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$want" ] && [ -x .venv/bin/tacimag ]; then

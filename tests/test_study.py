@@ -64,7 +64,7 @@ def test_tiny_study_survives_a_kill_and_completes(tmp_path, capsys):
     assert "<table" in html and "data:image/png;base64" in html
     for run in ("vision", "ff_imag"):
         report = json.loads((root / "pih" / run / "seed0" / "eval.json").read_text())
-        assert report["n_rollouts"] == 4
+        assert report["n_rollouts"] == 2
 
 
 def test_changed_settings_change_the_hashes_downstream(tmp_path):

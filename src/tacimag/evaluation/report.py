@@ -300,6 +300,7 @@ class Table:
     notes: list[str] = field(default_factory=list)
     row_kinds: list[str] | None = None  # per row: "", "paper", "sep"
     md_columns: list[str] | None = None
+    numeric: bool = True  # right-align the cells that hold numbers
 
 
 def _pct(x: float | None, digits: int = 1) -> str:
@@ -341,6 +342,9 @@ def table_markdown(t: Table, number: str) -> str:
     return "\n".join(lines) + "\n"
 
 
+_NUMERIC = re.compile(r"^[-+−]?\d[\d.,]*( |$|%)")
+
+
 def _e(text) -> str:
     return html.escape(str(text), quote=True)
 
@@ -357,7 +361,9 @@ def table_html(t: Table, number: str) -> str:
         kind = (t.row_kinds or [""] * len(t.rows))[i]
         out.append(f'<tr class="{kind}">' if kind else "<tr>")
         for j, c in enumerate(row):
-            cls = " ".join(x for x in (c.kind, "best" if c.bold else "", "num" if j else "") if x)
+            align = ("num" if t.numeric and j and (_NUMERIC.match(c.text) or c.text in ("—", "n/a"))
+                     else "")
+            cls = " ".join(x for x in (c.kind, "best" if c.bold else "", align) if x)
             text = _e(c.text)
             if c.bold:
                 text = f"<strong>{text}</strong>"
@@ -698,7 +704,7 @@ _RGB_ROWS = (("model", "TacImag model (ours)"), ("baseline_background", "baselin
 def _eval_note(t: str, mod: str, m: dict) -> str:
     eps = m.get("episodes")
     return (f"{t} {MODALITY_LABELS[mod]}: {m.get('split', '?')} split, {m.get('n_frames', '?')} "
-            f"frames from {len(eps) if isinstance(eps, list) else '?'} episodes, model step "
+            f"frames from {len(eps) if isinstance(eps, list) else '?'} episode(s), model step "
             f"{m.get('model_step', '?')}, {m.get('num_inference_steps', '?')} DDIM steps.")
 
 
@@ -832,7 +838,8 @@ def strip_figure(study: Study, task: str, mod: str, out: Path) -> tuple[Path, st
               f"imagined {MODALITY_LABELS[mod]}"]
     aspect = rows[1][0].shape[1] / rows[1][0].shape[0]
     n = len(steps)
-    fig = Figure(figsize=(1.0 + 1.45 * aspect * n, 1.45 * 3 + 0.7), dpi=100)
+    panel = 1.15  # inches per panel row
+    fig = Figure(figsize=(0.6 + panel * aspect * n, panel * 3 + 0.6), dpi=100)
     FigureCanvasAgg(fig)
     axes = fig.subplots(3, n, squeeze=False)
     for r in range(3):
@@ -842,11 +849,11 @@ def strip_figure(study: Study, task: str, mod: str, out: Path) -> tuple[Path, st
             ax.set_xticks([])
             ax.set_yticks([])
             if r == 0:
-                ax.set_title(f"t = {steps[c]}", fontsize=8)
+                ax.set_title(f"t = {steps[c]}", fontsize=9)
             if c == 0:
-                ax.set_ylabel(labels[r], fontsize=8)
+                ax.set_ylabel(labels[r], fontsize=8.5)
     fig.suptitle(f"{TASK_LABELS.get(task, task)} ({task}), {MODALITY_LABELS[mod]}: episode "
-                 f"{episode} ({which}), imagined with torch.Generator seed 0", fontsize=9)
+                 f"{episode} ({which}), imagined with torch.Generator seed 0", fontsize=10)
     fig.tight_layout(rect=(0, 0, 1, 0.95))
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out)
@@ -992,15 +999,17 @@ def run_tables(study: Study) -> list[Table]:
         ("finished units", f"{len(study.units)}, {_duration(unit_total)} in total"),
     ]
     tables = [Table("Study.", ["Field", "Value"],
-                    [[TCell(k, kind="label"), TCell(v)] for k, v in overview])]
+                    [[TCell(k, kind="label"), TCell(v)] for k, v in overview], numeric=False)]
     versions = m.get("versions") if isinstance(m.get("versions"), dict) else {}
     settings = _flatten(m.get("settings") if isinstance(m.get("settings"), dict) else {})
     tables.append(Table("Versions.", ["Package", "Version"],
                         [[TCell(str(k), kind="label"), TCell(str(v))] for k, v in versions.items()]
-                        or [[TCell("n/a", kind="label"), _missing("not recorded")]]))
+                        or [[TCell("n/a", kind="label"), _missing("not recorded")]],
+                        numeric=False))
     tables.append(Table("Settings (study.json).", ["Setting", "Value"],
                         [[TCell(k, kind="label"), TCell(v)] for k, v in settings]
-                        or [[TCell("n/a", kind="label"), _missing("not recorded")]]))
+                        or [[TCell("n/a", kind="label"), _missing("not recorded")]],
+                        numeric=False))
     by_kind: dict[str, list[float]] = {}
     rows, kinds = [], []
     for u in study.units:
@@ -1066,7 +1075,8 @@ nav a { color: var(--accent); text-decoration:none; margin-right:14px; }
   vertical-align:-1px; margin-right:4px; }
 .tablewrap { overflow-x:auto; margin: 10px 0 18px; }
 table { border-collapse: collapse; font-size: 0.86em; min-width: 40%; }
-caption { caption-side: top; text-align:left; padding: 4px 0 8px; font-size:1.02em; }
+caption { caption-side: top; text-align:left; padding: 4px 0 8px; font-size:1.02em;
+  white-space: nowrap; }
 th, td { border: 1px solid var(--line); padding: 4px 8px; vertical-align: top; }
 thead th { background:#edf2f7; font-weight:600; text-align:center; }
 thead th.grp { background:#e2e8f0; }
@@ -1075,7 +1085,7 @@ tbody th { text-align:left; font-weight:500; white-space:nowrap; background:#faf
 td.num { text-align: right; white-space: nowrap; font-variant-numeric: tabular-nums; }
 tbody tr:nth-child(even) td { background:#fbfdff; }
 td.best { background:#fefcbf !important; }
-td.missing { color: var(--muted); font-style: italic; }
+td.missing { color: var(--muted); font-style: italic; text-align: center; }
 td.paper { color: var(--paper); background:#faf5ff !important; }
 tr.paper th { color: var(--paper); }
 tr.total th, tr.total td { border-top: 2px solid #a0aec0; font-weight:600; }
@@ -1326,6 +1336,7 @@ def _render_html(study: Study, sections: list[Section], *, max_html_bytes: int,
 
     # Pass 2: the videos, within what is left of the size budget.
     budget = max_html_bytes - len(page([p for p in body if isinstance(p, str)])) - 200_000
+    autoplay = sum(len(body[slot][0]) for slot in video_slots) <= 12  # else play on demand
     for slot in video_slots:
         picks, per_config = body[slot]
         figs = []
@@ -1343,7 +1354,8 @@ def _render_html(study: Study, sections: list[Section], *, max_html_bytes: int,
                 continue
             budget -= size
             uri = _data_uri(mime, data)
-            media = (f'<video controls loop muted playsinline preload="auto" src="{uri}"></video>'
+            media = (f'<video controls loop muted playsinline preload="auto"'
+                     f'{" autoplay" if autoplay else ""} src="{uri}"></video>'
                      if mime.startswith("video/") else f'<img alt="{_e(path.name)}" src="{uri}">')
             cap = _e(label + (f" ({note})" if note else ""))
             figs.append(f"<figure>{media}<figcaption>{cap}</figcaption></figure>")

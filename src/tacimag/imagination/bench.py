@@ -8,13 +8,12 @@ DDIM with ``num_inference_steps`` denoiser calls, un-normalisation).
 
 from __future__ import annotations
 
-import time
-
 import numpy as np
 import torch
 
 from tacimag.imagination.config import ImaginationConfig
 from tacimag.imagination.model import ImaginationSpec, TactileImagination
+from tacimag.timing import median_seconds
 
 SHAPES = {"quick": {"camera": 96, "tactile": (120, 160)},
           "paper": {"camera": 256, "tactile": (240, 320)}}
@@ -49,17 +48,6 @@ def _batch(spec: ImaginationSpec, n: int) -> dict[str, torch.Tensor]:
     return batch
 
 
-def _median_s(fn, repeats: int, warmup: int = 2) -> float:
-    for _ in range(warmup):
-        fn()
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return float(np.median(times))
-
-
 def bench_one(modality: str, preset: str, train_repeats: int = 5, latency_repeats: int = 20
               ) -> dict:
     """Training step (fp32 and bf16 autocast) and ``imagine`` latency at batch 1 and 64."""
@@ -80,19 +68,19 @@ def bench_one(modality: str, preset: str, train_repeats: int = 5, latency_repeat
            "params_m": sum(p.numel() for p in model.parameters()) / 1e6,
            "num_inference_steps": config.num_inference_steps,
            "torch_threads": torch.get_num_threads()}
-    row["train_step_ms_fp32"] = 1e3 * _median_s(lambda: train_step(False), train_repeats)
-    row["train_step_ms_bf16"] = 1e3 * _median_s(lambda: train_step(True), train_repeats)
+    row["train_step_ms_fp32"] = 1e3 * median_seconds(lambda: train_step(False), train_repeats)
+    row["train_step_ms_bf16"] = 1e3 * median_seconds(lambda: train_step(True), train_repeats)
     model.eval()
     for n in (1, 64):
         obs = {k: v[:n] for k, v in _batch(spec, n).items()}
         reps = latency_repeats if n == 1 else max(3, latency_repeats // 5)
-        row[f"ddim_latency_ms_b{n}"] = 1e3 * _median_s(lambda o=obs: model.imagine(o), reps)
+        row[f"ddim_latency_ms_b{n}"] = 1e3 * median_seconds(lambda o=obs: model.imagine(o), reps)
     # a batch-1 query is dominated by per-layer overhead: one thread avoids sync costs
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
         obs = {k: v[:1] for k, v in _batch(spec, 1).items()}
-        row["ddim_latency_ms_b1_1thread"] = 1e3 * _median_s(lambda: model.imagine(obs),
+        row["ddim_latency_ms_b1_1thread"] = 1e3 * median_seconds(lambda: model.imagine(obs),
                                                              latency_repeats)
     finally:
         torch.set_num_threads(threads)

@@ -7,7 +7,7 @@ the camera image, the authors' optimiser and EMA) for GPUs.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field, fields, replace
+from dataclasses import asdict, dataclass, field, replace
 
 MODALITIES = ("tacff", "tacrgb")
 DATASET_KEY = {"tacff": "tactile_ff", "tacrgb": "tactile_rgb"}
@@ -42,6 +42,7 @@ class ImaginationConfig:
         steps, batch_size, lr, weight_decay, warmup_steps, ema_power,
         mixed_precision (``no`` | ``bf16``), val_every, checkpoint_every,
         val_fraction (held-out episodes), seed.
+    extra: free-form notes stored with the model (tacimag does not read them).
     """
 
     modality: str = "tacff"
@@ -113,12 +114,6 @@ class ImaginationConfig:
 
     @classmethod
     def from_dict(cls, data: dict) -> ImaginationConfig:
-        known = {f.name for f in fields(cls)}
-        unknown = set(data) - known
-        if unknown:
-            raise ValueError(f"unknown imagination config field(s): {sorted(unknown)}")
-        values = dict(data)
-        for key in ("block_channels", "tacrgb_size"):
-            if key in values:
-                values[key] = tuple(values[key])
-        return cls(**values)
+        from tacimag.models.checkpoint import config_from_dict
+
+        return config_from_dict(cls, data, ("block_channels", "tacrgb_size"))

@@ -17,7 +17,7 @@ from tacimag.imagination.model import ImaginationSpec, TactileImagination
 from tacimag.models.checkpoint import (
     CheckpointError,
     load_module_state,
-    read_json,
+    read_folder_config,
     read_tensors,
     write_json,
     write_tensors,
@@ -36,17 +36,7 @@ def save_pretrained(model: TactileImagination, folder: str | Path, extra: dict) 
 
 
 def read_model_config(folder: str | Path) -> dict:
-    folder = Path(folder)
-    if not folder.exists():
-        raise CheckpointError(f"{folder}: no such imagination model folder")
-    meta = read_json(folder / "config.json")
-    if meta.get("kind") != KIND:
-        raise CheckpointError(
-            f"{folder}: not a tacimag imagination model (kind={meta.get('kind')!r})"
-        )
-    if meta.get("format_version") != FORMAT_VERSION:
-        raise CheckpointError(f"{folder}: unsupported format version {meta.get('format_version')}")
-    return meta
+    return read_folder_config(folder, KIND, FORMAT_VERSION, "imagination model")
 
 
 def load_pretrained(folder: str | Path, modality: str | None = None,

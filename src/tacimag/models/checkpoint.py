@@ -19,9 +19,9 @@ from safetensors.torch import load_file, save_file
 
 from tacimag.models.errors import CheckpointError
 
-__all__ = ["CheckpointError", "read_json", "write_json", "read_tensors", "write_tensors",
-           "load_module_state", "optimizer_tensors", "load_optimizer", "save_training_state",
-           "latest_training_state"]
+__all__ = ["CheckpointError", "read_json", "write_json", "read_folder_config", "config_from_dict",
+           "read_tensors", "write_tensors", "load_module_state", "optimizer_tensors",
+           "load_optimizer", "save_training_state", "latest_training_state"]
 
 
 def write_json(obj: Any, path: str | Path) -> None:
@@ -41,6 +41,39 @@ def read_json(path: str | Path) -> dict:
         return json.loads(path.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise CheckpointError(f"{path}: not valid JSON ({exc})") from None
+
+
+def read_folder_config(folder: str | Path, kind: str, version: int, what: str) -> dict:
+    """``folder/config.json`` of a saved ``kind`` (e.g. ``tacimag.policy``), checked.
+
+    ``what`` names the thing in error messages ("imagination model", ...).
+    """
+    folder = Path(folder)
+    if not folder.exists():
+        raise CheckpointError(f"{folder}: no such {what} folder")
+    meta = read_json(folder / "config.json")
+    if meta.get("kind") != kind:
+        raise CheckpointError(f"{folder}: not a tacimag {what} (kind={meta.get('kind')!r})")
+    if meta.get("format_version") != version:
+        raise CheckpointError(f"{folder}: unsupported format version {meta.get('format_version')}")
+    return meta
+
+
+def config_from_dict(cls, data: dict, tuple_fields: tuple[str, ...]):
+    """A configuration dataclass from its JSON form (lists back to tuples).
+
+    Unknown fields are refused with ValueError.
+    """
+    from dataclasses import fields
+
+    unknown = set(data) - {f.name for f in fields(cls)}
+    if unknown:
+        raise ValueError(f"unknown {cls.__name__} field(s): {sorted(unknown)}")
+    values = dict(data)
+    for key in tuple_fields:
+        if key in values:
+            values[key] = tuple(values[key])
+    return cls(**values)
 
 
 def write_tensors(tensors: dict[str, torch.Tensor], path: str | Path) -> None:

@@ -10,9 +10,7 @@ DDPM steps (what the paper authors' code runs).
 from __future__ import annotations
 
 import copy
-import time
 
-import numpy as np
 import torch
 from diffusers import DDPMScheduler
 
@@ -20,6 +18,7 @@ from tacimag.imagination.bench import _synthetic as synthetic_imagination
 from tacimag.policy.config import TACTILE_CONFIGS, PolicyConfig
 from tacimag.policy.model import DiffusionPolicy, PolicySpec
 from tacimag.policy.tactile import ImaginedTactile, RealTactile, TactileSource
+from tacimag.timing import median_seconds
 
 CAMERA = {"quick": 96, "paper": 256}
 TACTILE_RGB = {"quick": (120, 160), "paper": (240, 320)}
@@ -68,17 +67,6 @@ def _obs(policy: DiffusionPolicy, batch: int, preset: str) -> dict[str, torch.Te
     return obs
 
 
-def _median_s(fn, repeats: int, warmup: int = 1) -> float:
-    for _ in range(warmup):
-        fn()
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return float(np.median(times))
-
-
 def bench_one(tactile: str, preset: str = "quick", train_repeats: int = 3,
               query_repeats: int = 10) -> dict:
     policy = _policy(tactile, preset)
@@ -95,17 +83,17 @@ def bench_one(tactile: str, preset: str = "quick", train_repeats: int = 3,
     row = {"preset": preset, "tactile": tactile, "batch_size": policy.config.batch_size,
            "params_m": sum(p.numel() for p in policy.parameters()) / 1e6,
            "torch_threads": torch.get_num_threads()}
-    row["train_step_ms"] = 1e3 * _median_s(train_step, train_repeats)
+    row["train_step_ms"] = 1e3 * median_seconds(train_step, train_repeats)
     policy.eval()
     one = {k: v[:1] for k, v in _obs(policy, 1, preset).items() if k != "action"}
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # batch-1 queries: one thread avoids synchronisation overhead
     try:
-        row["query_ms_ddim10"] = 1e3 * _median_s(lambda: policy.predict_actions(one),
+        row["query_ms_ddim10"] = 1e3 * median_seconds(lambda: policy.predict_actions(one),
                                                  query_repeats)
         ddpm_policy = copy.copy(policy)
         ddpm_policy.sampler = DDPMScheduler.from_config(policy.noise_scheduler.config)
-        row["query_ms_ddpm100"] = 1e3 * _median_s(
+        row["query_ms_ddpm100"] = 1e3 * median_seconds(
             lambda: ddpm_policy.predict_actions(one, num_steps=100), max(3, query_repeats // 3))
     finally:
         torch.set_num_threads(threads)

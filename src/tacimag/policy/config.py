@@ -14,7 +14,7 @@ executes the first 8, then observes again.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import asdict, dataclass, replace
 
 # --tactile: (representation, source)
 TACTILE_CONFIGS = {
@@ -120,12 +120,6 @@ class PolicyConfig:
 
     @classmethod
     def from_dict(cls, data: dict) -> PolicyConfig:
-        known = {f.name for f in fields(cls)}
-        unknown = set(data) - known
-        if unknown:
-            raise ValueError(f"unknown policy config field(s): {sorted(unknown)}")
-        values = dict(data)
-        for key in ("down_dims", "tactile_image_size"):
-            if key in values:
-                values[key] = tuple(values[key])
-        return cls(**values)
+        from tacimag.models.checkpoint import config_from_dict
+
+        return config_from_dict(cls, data, ("down_dims", "tactile_image_size"))

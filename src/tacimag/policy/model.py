@@ -134,7 +134,8 @@ class DiffusionPolicy(nn.Module):
 
         With ``return_tactile`` also the tactile input the source gave (B, T_obs, ...).
         """
-        obs = strip_tactile(obs, self.tactile.reads)
+        device = self.state_min.device
+        obs = {k: v.to(device) for k, v in strip_tactile(obs, self.tactile.reads).items()}
         camera = obs[self.spec.camera_key]
         b, t = camera.shape[:2]
         images = uint8_to_unit(camera.reshape(b * t, *camera.shape[2:]))
@@ -160,10 +161,11 @@ class DiffusionPolicy(nn.Module):
     def compute_loss(self, batch: dict, generator: torch.Generator | None = None) -> torch.Tensor:
         """batch: observation keys (B, T_obs, ...) and ``action`` (B, horizon, A)."""
         cond = self.encode(batch, train=True, generator=generator)
-        actions = _minmax(batch["action"].float(), self.action_min, self.action_max)
-        noise = torch.randn(actions.shape, generator=generator)
+        device = cond.device
+        actions = _minmax(batch["action"].to(device).float(), self.action_min, self.action_max)
+        noise = torch.randn(actions.shape, generator=generator).to(device)
         steps = torch.randint(0, self.config.num_train_timesteps, (len(actions),),
-                              generator=generator)
+                              generator=generator).to(device)
         noisy = self.noise_scheduler.add_noise(actions, noise, steps)
         return F.mse_loss(self.unet(noisy, steps, cond).float(), noise)
 
@@ -177,11 +179,14 @@ class DiffusionPolicy(nn.Module):
         """
         cond, tactile = self.encode(obs, train=False, generator=generator, return_tactile=True)
         self.sampler.set_timesteps(num_steps or self.config.num_inference_steps)
-        x = torch.randn((len(cond), self.config.horizon, self.spec.action_dim), generator=generator)
+        x = torch.randn((len(cond), self.config.horizon, self.spec.action_dim),
+                        generator=generator).to(cond.device)
         for k in self.sampler.timesteps:
             x = self.sampler.step(self.unet(x, k, cond), k, x).prev_sample
         span = self.action_max - self.action_min
-        actions = (x + 1.0) / 2.0 * span + self.action_min
+        actions = ((x + 1.0) / 2.0 * span + self.action_min).cpu()
+        if tactile is not None:
+            tactile = tactile.cpu()
         return (actions, tactile) if return_tactile else actions
 
 

@@ -17,7 +17,7 @@ from tacimag.imagination.pretrained import load_pretrained as load_imagination
 from tacimag.models.checkpoint import (
     CheckpointError,
     load_module_state,
-    read_json,
+    read_folder_config,
     read_tensors,
     write_json,
     write_tensors,
@@ -57,15 +57,7 @@ def save_policy(policy: DiffusionPolicy, folder: Path, step: int, extra: dict) -
 
 
 def read_policy_config(run_dir: str | Path) -> dict:
-    run_dir = Path(run_dir)
-    if not run_dir.exists():
-        raise CheckpointError(f"{run_dir}: no such policy run folder")
-    meta = read_json(run_dir / "config.json")
-    if meta.get("kind") != KIND:
-        raise CheckpointError(f"{run_dir}: not a tacimag policy run (kind={meta.get('kind')!r})")
-    if meta.get("format_version") != FORMAT_VERSION:
-        raise CheckpointError(f"{run_dir}: unsupported format version {meta.get('format_version')}")
-    return meta
+    return read_folder_config(run_dir, KIND, FORMAT_VERSION, "policy run")
 
 
 def policy_checkpoints(run_dir: str | Path) -> list[Path]:

@@ -66,10 +66,11 @@ class ImaginedTactile(TactileSource):
     def __call__(self, obs: dict, generator: torch.Generator | None = None):
         keys = self.model.required_keys
         b, t = obs[keys[0]].shape[:2]
+        device = obs[keys[0]].device
         flat = {k: obs[k].reshape(b * t, *obs[k].shape[2:]) for k in keys}
         cond = self.model.condition(flat, train=False)
         x = self.model.sample(cond, self.num_steps, generator)
         tactile = self.model.unnormalize_target(x)
         if self.modality == "tacrgb":
             tactile = tactile.round().to(torch.uint8)
-        return tactile.reshape(b, t, *tactile.shape[1:])
+        return tactile.reshape(b, t, *tactile.shape[1:]).to(device)

@@ -19,16 +19,7 @@ import numpy as np
 from tacimag.sensors import gel
 from tacimag.sim import make
 from tacimag.sim.scene import TACTILE_CAMERA_BEHIND
-
-
-def _median_ms(fn, repeats: int) -> float:
-    fn()  # warm-up
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return float(np.median(times) * 1e3)
+from tacimag.timing import median_seconds
 
 
 def bench_sim(task: str = "pih", preset: str = "quick", steps: int = 300,
@@ -70,6 +61,10 @@ def bench_sim(task: str = "pih", preset: str = "quick", steps: int = 300,
     return result
 
 
+def _ms(fn, repeats: int) -> float:
+    return 1e3 * median_seconds(fn, repeats)
+
+
 def _time_tactile_components(env, repeats: int) -> dict:
     d, cfg = env.data, env.config
     sensor = env.sensors[0]
@@ -89,11 +84,11 @@ def _time_tactile_components(env, repeats: int) -> dict:
         return gel.force_field(-height, n, s, points)
 
     return {
-        "tacrgb_depth_render_ms": _median_ms(depth, repeats),
-        "tacrgb_height_map_ms": _median_ms(
+        "tacrgb_depth_render_ms": _ms(depth, repeats),
+        "tacrgb_height_map_ms": _ms(
             lambda: gel.height_map(depth_map, TACTILE_CAMERA_BEHIND, press), repeats),
-        "tacrgb_shading_ms": _median_ms(lambda: env._shader.shade(height), repeats),
-        "tacff_ms": _median_ms(tacff, repeats),
+        "tacrgb_shading_ms": _ms(lambda: env._shader.shade(height), repeats),
+        "tacff_ms": _ms(tacff, repeats),
         "contact_pressed_pixels": int((height < 0).sum()),
         "contact_normal_force_n": float(normal),
     }
