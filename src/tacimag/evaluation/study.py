@@ -252,6 +252,10 @@ def run_study(out: str, tasks: list[str], tactile: list[str], seeds: list[int],
             ready = [u for u in pending.values()
                      if all(d in done for d in u.deps)][: max(1, jobs) - len(running)]
             for unit in ready:
+                if unit.kind == "report":
+                    # every experiment unit is done: the report may call the study finished
+                    info["finished"] = _now()
+                    study_file.write_text(json.dumps(info, indent=2))
                 log(f"start {unit.id}")
                 threads = max(1, (os.cpu_count() or 1) // jobs) if jobs > 1 else None
                 running[pool.submit(_run_unit, root, unit, hashes[unit.id], log,
@@ -264,6 +268,7 @@ def run_study(out: str, tasks: list[str], tactile: list[str], seeds: list[int],
                 unit_id = running.pop(future)
                 future.result()  # re-raises a failed unit
                 done.add(unit_id)
-    info["finished"] = _now()
-    study_file.write_text(json.dumps(info, indent=2))
+    if info["finished"] is None:  # nothing was left to run
+        info["finished"] = _now()
+        study_file.write_text(json.dumps(info, indent=2))
     return root

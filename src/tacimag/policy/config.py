@@ -41,7 +41,9 @@ class PolicyConfig:
         crop: random-crop fraction for the camera (centre crop at inference).
         tactile_image_size: TacRGB is resized to this (H, W) before encoding.
         n_obs_steps, horizon, n_action_steps: see the module docstring.
-        down_dims: widths of the temporal U-Net.
+        down_dims: widths of the temporal U-Net (quick 32-64-128 keeps an
+            ``ff_imag`` query at batch 1 within ~100 ms on 2 CPU cores; paper
+            256-512-1024 as Diffusion Policy).
         num_train_timesteps: DDPM steps (noise prediction); num_inference_steps:
             DDIM steps per query (the paper's 10).
         Imagined tactile is generated online, for every observation step of
@@ -60,7 +62,7 @@ class PolicyConfig:
     n_obs_steps: int = 2
     horizon: int = 16
     n_action_steps: int = 8
-    down_dims: tuple[int, ...] = (64, 128, 256)
+    down_dims: tuple[int, ...] = (32, 64, 128)
     num_train_timesteps: int = 100
     num_inference_steps: int = 10
 
