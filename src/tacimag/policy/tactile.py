@@ -62,6 +62,10 @@ class ImaginedTactile(TactileSource):
         self.modality = model.spec.modality
         self.num_steps = num_steps
 
+    def __deepcopy__(self, memo):
+        # frozen and read-only: copies of a policy (its EMA model) share one G_phi
+        return self
+
     @torch.no_grad()
     def __call__(self, obs: dict, generator: torch.Generator | None = None):
         keys = self.model.required_keys
