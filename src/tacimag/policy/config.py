@@ -38,14 +38,24 @@ class PolicyConfig:
         encoder: ``small`` (CPU) or ``resnet18`` (GroupNorm), for the camera
             and, for TacRGB, the tactile image (the same architecture for real
             and imagined TacRGB).
+        pool: how the image encoders end: ``spatial_softmax`` (keypoints, as
+            Diffusion Policy; keeps where things are) or ``mean``.
+        image_size: the camera image is resized to this (H, W) before the crop
+            (None: the dataset's resolution). 64 x 64 costs ~half of 96 x 96.
         crop: random-crop fraction for the camera (centre crop at inference).
         tactile_image_size: TacRGB is resized to this (H, W) before encoding.
         n_obs_steps, horizon, n_action_steps: see the module docstring.
         down_dims: widths of the temporal U-Net (quick 32-64-128 keeps an
             ``ff_imag`` query at batch 1 within ~100 ms on 2 CPU cores; paper
             256-512-1024 as Diffusion Policy).
-        num_train_timesteps: DDPM steps (noise prediction); num_inference_steps:
-            DDIM steps per query (the paper's 10).
+        num_train_timesteps: DDPM steps; num_inference_steps: DDIM steps per
+            query (the paper's 10).
+        prediction_type: what the U-Net predicts: ``sample`` (the clean action
+            sequence; quick) or ``epsilon`` (the noise, as Diffusion Policy and
+            the paper; paper preset). Measured on sorting, 4 demonstrations,
+            1,500 steps: ``sample`` replays 4/5 of its own initial states with
+            open-loop error 0.03-0.09, ``epsilon`` 0/5 with errors above the
+            mean-action baseline (docs/results.md).
         Imagined tactile is generated online, for every observation step of
         every batch, at training and at rollout, as in the paper.
     Training:
@@ -57,6 +67,8 @@ class PolicyConfig:
     tactile: str = "vision"
     camera: str | None = None
     encoder: str = "small"
+    pool: str = "spatial_softmax"
+    image_size: tuple[int, int] | None = (64, 64)
     crop: float = 0.9
     tactile_image_size: tuple[int, int] = (60, 80)
     n_obs_steps: int = 2
@@ -65,6 +77,7 @@ class PolicyConfig:
     down_dims: tuple[int, ...] = (32, 64, 128)
     num_train_timesteps: int = 100
     num_inference_steps: int = 10
+    prediction_type: str = "sample"
 
     steps: int = 2000
     batch_size: int = 64
@@ -85,7 +98,8 @@ class PolicyConfig:
 
     @classmethod
     def paper(cls, tactile: str = "vision", **overrides) -> PolicyConfig:
-        base = cls(tactile=tactile, encoder="resnet18", tactile_image_size=(120, 160),
+        base = cls(tactile=tactile, encoder="resnet18", image_size=None, prediction_type="epsilon",
+                   tactile_image_size=(120, 160),
                    down_dims=(256, 512, 1024), steps=100000, lr=1e-4, warmup_steps=500,
                    mixed_precision="bf16", val_every=5000, checkpoint_every=5000)
         return replace(base, **overrides)
@@ -114,6 +128,8 @@ class PolicyConfig:
         if self.horizon % 2 ** (len(self.down_dims) - 1):
             raise ValueError(f"horizon {self.horizon} must be divisible by "
                              f"{2 ** (len(self.down_dims) - 1)} for down_dims {self.down_dims}")
+        if self.prediction_type not in ("epsilon", "sample"):
+            raise ValueError("prediction_type must be 'epsilon' or 'sample'")
         if self.mixed_precision not in ("no", "bf16"):
             raise ValueError("mixed_precision must be 'no' or 'bf16'")
 
@@ -124,4 +140,4 @@ class PolicyConfig:
     def from_dict(cls, data: dict) -> PolicyConfig:
         from tacimag.models.checkpoint import config_from_dict
 
-        return config_from_dict(cls, data, ("down_dims", "tactile_image_size"))
+        return config_from_dict(cls, data, ("down_dims", "tactile_image_size", "image_size"))

@@ -92,15 +92,15 @@ class DiffusionPolicy(nn.Module):
                              f"for {spec.tactile_modality}")
         self.config, self.spec = config, spec
         self.tactile = tactile  # a plain attribute: its model is not part of the policy
-        self.vision_encoder = make_image_encoder(config.encoder)
-        h, w = spec.camera_shape
+        self.vision_encoder = make_image_encoder(config.encoder, config.pool)
+        h, w = config.image_size or spec.camera_shape
         self.crop = (max(8, int(round(h * config.crop))), max(8, int(round(w * config.crop))))
         feature_dim = self.vision_encoder.out_dim + len(spec.state_min)
         self.tactile_encoder = None
         if spec.tactile_modality == "tacff":
             self.tactile_encoder = ForceFieldEncoder()
         elif spec.tactile_modality == "tacrgb":
-            self.tactile_encoder = make_image_encoder(config.encoder)
+            self.tactile_encoder = make_image_encoder(config.encoder, config.pool)
         if self.tactile_encoder is not None:
             feature_dim += self.tactile_encoder.out_dim
         self.unet = ConditionalUNet1D(spec.action_dim, feature_dim * config.n_obs_steps,
@@ -117,7 +117,7 @@ class DiffusionPolicy(nn.Module):
         buffer("tactile_std", spec.tactile_std or (1.0,))
         self.noise_scheduler = DDPMScheduler(
             num_train_timesteps=config.num_train_timesteps, beta_schedule="squaredcos_cap_v2",
-            clip_sample=True, prediction_type="epsilon",
+            clip_sample=True, prediction_type=config.prediction_type,
         )
         self.sampler = DDIMScheduler.from_config(self.noise_scheduler.config,
                                                  set_alpha_to_one=True, steps_offset=0)
@@ -139,6 +139,9 @@ class DiffusionPolicy(nn.Module):
         camera = obs[self.spec.camera_key]
         b, t = camera.shape[:2]
         images = uint8_to_unit(camera.reshape(b * t, *camera.shape[2:]))
+        if self.config.image_size and tuple(images.shape[2:]) != tuple(self.config.image_size):
+            images = F.interpolate(images, size=self.config.image_size, mode="bilinear",
+                                   align_corners=False, antialias=True)
         images = crop_images(images, self.crop, train=train, generator=generator)
         features = [self.vision_encoder(images)]
         given = self.tactile(obs, generator)
@@ -167,7 +170,8 @@ class DiffusionPolicy(nn.Module):
         steps = torch.randint(0, self.config.num_train_timesteps, (len(actions),),
                               generator=generator).to(device)
         noisy = self.noise_scheduler.add_noise(actions, noise, steps)
-        return F.mse_loss(self.unet(noisy, steps, cond).float(), noise)
+        target = noise if self.config.prediction_type == "epsilon" else actions
+        return F.mse_loss(self.unet(noisy, steps, cond).float(), target)
 
     # ------------------------------------------------------------ inference
     @torch.no_grad()
@@ -190,19 +194,32 @@ class DiffusionPolicy(nn.Module):
         return (actions, tactile) if return_tactile else actions
 
 
+# The narrowest range min-max normalisation may stretch to [-1, 1], per key and
+# in that key's unit. A dimension the expert barely moves (the upright-keeping
+# rotation, +-0.003 action units; the quaternion, +-1e-3) would otherwise turn
+# its noise into full-scale inputs and targets.
+MIN_ACTION_RANGE = 0.2  # action units (the env's actions lie in [-1, 1])
+MIN_STATE_RANGE = {"ee_pos": 0.01, "ee_quat": 0.2, "gripper": 0.002}  # m, unit quaternion, m
+
+
+def widened_range(low: np.ndarray, high: np.ndarray, min_range: np.ndarray | float
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """(low, high) widened symmetrically about their centre to at least ``min_range``."""
+    centre, half = (low + high) / 2.0, np.maximum((high - low) / 2.0, np.asarray(min_range) / 2.0)
+    return centre - half, centre + half
+
+
 def fit_policy_spec(task: str, camera_key: str, state_keys: tuple[str, ...],
                     frames: dict[str, np.ndarray], modality: str | None,
                     tactile: np.ndarray | None) -> PolicySpec:
     """Normalisation statistics from the training frames."""
     state = np.concatenate([frames[k].reshape(len(frames[k]), -1) for k in state_keys], 1)
     actions = frames["action"]
-    a_min, a_max = actions.min(axis=0), actions.max(axis=0)
-    # a dimension the expert never moves keeps a unit range instead of dividing by ~0
-    flat = (a_max - a_min) < 1e-4
-    a_min, a_max = np.where(flat, a_min - 1.0, a_min), np.where(flat, a_max + 1.0, a_max)
-    s_min, s_max = state.min(axis=0), state.max(axis=0)
-    s_flat = (s_max - s_min) < 1e-6
-    s_min, s_max = np.where(s_flat, s_min - 1.0, s_min), np.where(s_flat, s_max + 1.0, s_max)
+    a_min, a_max = widened_range(actions.min(axis=0), actions.max(axis=0), MIN_ACTION_RANGE)
+    state_floor = np.concatenate([
+        np.full(frames[k].reshape(len(frames[k]), -1).shape[1], MIN_STATE_RANGE.get(k, 1e-6))
+        for k in state_keys])
+    s_min, s_max = widened_range(state.min(axis=0), state.max(axis=0), state_floor)
     mean = std = shape = None
     if modality is not None:
         shape = tuple(int(v) for v in tactile.shape[1:])

@@ -1,0 +1,52 @@
+"""Image encoders: the keypoint pool keeps where things are; normalisation ranges."""
+
+import numpy as np
+import pytest
+import torch
+
+from tacimag.models.encoders import SpatialSoftmax, make_image_encoder
+from tacimag.policy.model import widened_range
+
+
+def test_spatial_softmax_finds_a_bright_spot():
+    pool = SpatialSoftmax(1, keypoints=1)
+    with torch.no_grad():  # the keypoint map is the input itself, sharpened
+        pool.to_maps.weight.fill_(50.0)
+        pool.to_maps.bias.zero_()
+    x = torch.zeros(2, 1, 9, 13)
+    x[0, 0, 0, 12] = 1.0  # top right
+    x[1, 0, 8, 0] = 1.0  # bottom left
+    out = pool(x)  # (B, 2): expected x, expected y
+    assert out.shape == (2, 2)
+    assert out[0].tolist() == pytest.approx([1.0, -1.0], abs=1e-3)
+    assert out[1].tolist() == pytest.approx([-1.0, 1.0], abs=1e-3)
+
+
+@pytest.mark.parametrize("name", ["small", "resnet18"])
+@pytest.mark.parametrize("pool", ["mean", "spatial_softmax"])
+def test_encoders_give_their_declared_width(name, pool):
+    encoder = make_image_encoder(name, pool)
+    assert encoder(torch.zeros(2, 3, 48, 48)).shape == (2, encoder.out_dim)
+
+
+def test_keypoints_follow_a_shifted_square():
+    torch.manual_seed(0)
+    image = torch.zeros(1, 3, 64, 64)
+    image[:, :, 8:16, 8:16] = 1.0
+    shifted = torch.roll(image, shifts=(40, 40), dims=(2, 3))
+    encoder = make_image_encoder("small", "spatial_softmax")
+    keypoints, features = encoder.pool, encoder.convs
+    with torch.no_grad():
+        a, b = keypoints(features(image)), keypoints(features(shifted))
+    assert (b - a).abs().max() > 0.1  # the keypoints follow the square
+
+
+def test_unknown_pool_is_refused():
+    with pytest.raises(ValueError, match="unknown pool"):
+        make_image_encoder("small", "max")
+
+
+def test_widened_range_keeps_wide_ranges_and_widens_narrow_ones():
+    low, high = widened_range(np.array([-0.5, 0.999]), np.array([0.5, 1.0]), np.array([0.2, 0.2]))
+    assert low.tolist() == pytest.approx([-0.5, 0.8995])
+    assert high.tolist() == pytest.approx([0.5, 1.0995])
