@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -41,11 +42,18 @@ def _sim_overrides(args) -> dict:
 def cmd_collect(args) -> int:
     from tqdm import tqdm
 
-    from tacimag.data.collect import collect, expert_success_rate
+    from tacimag.data.collect import check_collect_args, collect, expert_success_rate
+    from tacimag.data.store import DatasetError
 
     if args.overwrite and args.append:
         raise ValueError("--overwrite and --append exclude each other")
     mode = "overwrite" if args.overwrite else "append" if args.append else "x"
+    # everything is checked before the progress bar opens and the store is touched
+    check_collect_args(args.task, args.episodes, seed=args.seed, workers=args.workers,
+                       preset=args.preset, **_sim_overrides(args))
+    if mode == "x" and os.path.lexists(args.out):
+        raise DatasetError(args.out, "already exists; pass --overwrite to replace it "
+                                     "or --append to add episodes to it")
     total = args.episodes
     if mode == "append" and Path(args.out).exists():
         from tacimag.data import EpisodeStore
@@ -141,9 +149,10 @@ def cmd_train_imagination(args) -> int:
         overrides["prediction_type"] = args.prediction_type
     if args.camera:
         overrides["camera"] = args.camera
-    if args.batch_size:
+    if args.batch_size is not None:
         overrides["batch_size"] = args.batch_size
     config = ImaginationConfig.preset(args.preset, args.modality, **overrides)
+    config.validate()
     out = train_imagination(args.data, args.out, config)
     print(f"imagination model: {out}")
     return 0
@@ -216,6 +225,30 @@ def cmd_demo(args) -> int:
     return 0
 
 
+def _check_imagination_folder(path: str) -> None:
+    """``--imagination`` names an existing folder holding an imagination model."""
+    from tacimag.models.errors import CheckpointError
+
+    folder = Path(path)
+    if not folder.exists():
+        raise CheckpointError(f"--imagination {path}: no such folder")
+    if not folder.is_dir():
+        raise CheckpointError(f"--imagination {path}: is a file, not an imagination model "
+                              "folder (the --out of train-imagination)")
+    if not (folder / "model.safetensors").is_file():
+        raise CheckpointError(f"--imagination {path}: holds no model.safetensors, so it is not "
+                              "an imagination model folder (the --out of train-imagination)")
+
+
+def _check_at_least(args, minimums: dict[str, int]) -> None:
+    """Each integer option ``--name`` is at least its minimum."""
+    for name, minimum in minimums.items():
+        value = getattr(args, name)
+        if value < minimum:
+            flag = "--" + name.replace("_", "-")
+            raise ValueError(f"{flag} must be >= {minimum}, got {value}")
+
+
 def cmd_train_policy(args) -> int:
     from tacimag.policy.config import PolicyConfig
     from tacimag.policy.train import train_policy
@@ -227,6 +260,9 @@ def cmd_train_policy(args) -> int:
     if args.checkpoint_every is not None:
         overrides["val_every"] = args.checkpoint_every
     config = PolicyConfig.preset(args.preset, args.tactile, **overrides)
+    config.validate()
+    if args.imagination is not None:
+        _check_imagination_folder(args.imagination)
     out = train_policy(args.data, args.out, config, imagination=args.imagination)
     print(f"policy run: {out}")
     return 0
@@ -235,6 +271,7 @@ def cmd_train_policy(args) -> int:
 def cmd_evaluate(args) -> int:
     from tacimag.evaluation.rollout import evaluate_policy, format_eval
 
+    _check_at_least(args, {"checkpoints": 1, "inits": 1, "workers": 1, "videos": 0})
     report = evaluate_policy(args.run, checkpoints=args.checkpoints, inits=args.inits,
                              workers=args.workers, videos=args.videos)
     if args.json:

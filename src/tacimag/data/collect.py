@@ -101,6 +101,25 @@ def dataset_attrs(task: str, config: SimConfig, seed: int) -> dict:
     }
 
 
+def check_collect_args(task: str, episodes: int, seed: int = 0, workers: int = 1,
+                       preset: str = "quick", **overrides) -> SimConfig:
+    """Refuse bad collection arguments (ValueError, one line); returns the SimConfig.
+
+    Touches nothing on disk, so callers can check before opening a store or a
+    progress bar.
+    """
+    from tacimag.models.validation import check_int
+
+    if task not in TASKS:
+        raise ValueError(f"unknown task {task!r}; available: {', '.join(sorted(TASKS))}")
+    check_int("episodes", episodes, 1)
+    check_int("seed", seed, 0)
+    check_int("workers", workers, 1)
+    config = SimConfig.preset(preset, **overrides)
+    config.validate()
+    return config
+
+
 def collect(task: str, episodes: int, out: str, seed: int = 0, workers: int = 1,
             mode: str = "x", preset: str = "quick", keep_failures: bool = False,
             max_attempts: int | None = None, progress: Callable[[int], None] | None = None,
@@ -119,12 +138,7 @@ def collect(task: str, episodes: int, out: str, seed: int = 0, workers: int = 1,
         progress: called with 1 after each stored episode.
         overrides: SimConfig fields (resolutions, sensor side...).
     """
-    if task not in TASKS:
-        raise ValueError(f"unknown task {task!r}; available: {', '.join(sorted(TASKS))}")
-    if episodes < 1:
-        raise ValueError(f"episodes must be >= 1, got {episodes}")
-    config = SimConfig.preset(preset, **overrides)
-    config.validate()
+    config = check_collect_args(task, episodes, seed, workers, preset, **overrides)
     attrs = dataset_attrs(task, config, seed)
     if mode == "append" and not Path(out).exists():
         mode = "x"  # nothing to continue: start the store

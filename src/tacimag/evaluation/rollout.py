@@ -50,8 +50,9 @@ def rollout(runner, env, init_seed: int, record: bool = False) -> dict:
         obs, _, terminated, truncated, info = env.step(action)
         if terminated or truncated:
             break
+    milestones = {k: bool(info.get(k, False)) for k in env.task.milestones(env)}
     return {"init_seed": init_seed, "success": bool(info["success"]), "steps": steps,
-            "frames": frames}
+            "milestones": milestones, "frames": frames}
 
 
 def _init_worker(run_dir: str, task: str, preset: str, sim_overrides: dict) -> None:
@@ -117,18 +118,27 @@ def evaluate_policy(run_dir: str, checkpoints: int = 10, inits: int = 50, worker
         r.pop("frames")
     n_success = sum(r["success"] for r in results)
     low, high = wilson_interval(n_success, len(results))
-    per_checkpoint = {}
+    per_checkpoint, per_checkpoint_milestones = {}, {}
     for w in chosen:
         name = w.parent.name
-        outcomes = [r["success"] for r in results if r["checkpoint"] == name]
-        per_checkpoint[name] = sum(outcomes) / len(outcomes)
+        mine = [r for r in results if r["checkpoint"] == name]
+        per_checkpoint[name] = sum(r["success"] for r in mine) / len(mine)
+        per_checkpoint_milestones[name] = {
+            k: sum(r["milestones"][k] for r in mine) / len(mine) for k in mine[0]["milestones"]}
+    milestones = {}
+    for key in results[0]["milestones"] if results else ():
+        hits = sum(r["milestones"][key] for r in results)
+        milestones[key] = {"successes": hits, "rate": hits / len(results),
+                           "wilson95": list(wilson_interval(hits, len(results)))}
     report = {
         "run": str(Path(run_dir).resolve()), "task": task, "tactile": meta["tactile"],
         "checkpoints": [w.parent.name for w in chosen], "inits": inits,
         "init_seeds": [INIT_SEED_BASE + i for i in range(inits)],
         "n_rollouts": len(results), "successes": n_success,
         "success_rate": n_success / len(results), "wilson95": [low, high],
-        "per_checkpoint": per_checkpoint, "rollouts": results, "videos": video_files,
+        "per_checkpoint": per_checkpoint, "milestones": milestones,
+        "per_checkpoint_milestones": per_checkpoint_milestones, "rollouts": results,
+        "videos": video_files,
         "duration_s": time.time() - started,
     }
     write_json(report, Path(out or run_dir) / "eval.json")
@@ -137,6 +147,8 @@ def evaluate_policy(run_dir: str, checkpoints: int = 10, inits: int = 50, worker
 
 def format_eval(report: dict) -> str:
     low, high = report["wilson95"]
+    extra = "".join(f", {k} {m['rate']:.2f} [{m['wilson95'][0]:.2f}, {m['wilson95'][1]:.2f}]"
+                    for k, m in report.get("milestones", {}).items())
     return (f"{report['task']} {report['tactile']}: success {report['success_rate']:.2f} "
-            f"[{low:.2f}, {high:.2f}] over {report['n_rollouts']} rollouts "
+            f"[{low:.2f}, {high:.2f}]{extra} over {report['n_rollouts']} rollouts "
             f"({len(report['checkpoints'])} checkpoints x {report['inits']} inits)")

@@ -9,6 +9,14 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field, replace
 
+from tacimag.models.validation import (
+    check_diffusion_fields,
+    check_float,
+    check_int,
+    check_ints,
+    check_training_fields,
+)
+
 MODALITIES = ("tacff", "tacrgb")
 DATASET_KEY = {"tacff": "tactile_ff", "tacrgb": "tactile_rgb"}
 
@@ -97,6 +105,7 @@ class ImaginationConfig:
         return presets[name](modality, **overrides)
 
     def validate(self) -> None:
+        """Refuse impossible settings (ValueError, one line) before anything is built."""
         if self.modality not in MODALITIES:
             raise ValueError(f"modality must be one of {MODALITIES}, got {self.modality!r}")
         if self.prediction_type not in ("epsilon", "sample"):
@@ -105,6 +114,14 @@ class ImaginationConfig:
             raise ValueError("only n_obs_steps=1 (the paper's setting) is implemented")
         if self.mixed_precision not in ("no", "bf16"):
             raise ValueError("mixed_precision must be 'no' or 'bf16'")
+        check_float("crop", self.crop, above=0.0, at_most=1.0)
+        check_ints("block_channels", self.block_channels)
+        check_int("blocks_per_level", self.blocks_per_level, 1)
+        check_ints("tacrgb_size", self.tacrgb_size, length=2)
+        check_int("tacrgb_unshuffle", self.tacrgb_unshuffle, 1)
+        check_int("state_embed_dim", self.state_embed_dim, 1)
+        check_diffusion_fields(self)
+        check_training_fields(self)
         h, w = self.tacrgb_size
         if h % self.tacrgb_unshuffle or w % self.tacrgb_unshuffle:
             raise ValueError(f"tacrgb_size {self.tacrgb_size} not divisible by unshuffle")

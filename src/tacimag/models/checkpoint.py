@@ -51,6 +51,8 @@ def read_folder_config(folder: str | Path, kind: str, version: int, what: str) -
     folder = Path(folder)
     if not folder.exists():
         raise CheckpointError(f"{folder}: no such {what} folder")
+    if not folder.is_dir():
+        raise CheckpointError(f"{folder}: is a file; expected the folder of a saved {what}")
     meta = read_json(folder / "config.json")
     if meta.get("kind") != kind:
         raise CheckpointError(f"{folder}: not a tacimag {what} (kind={meta.get('kind')!r})")

@@ -1,6 +1,10 @@
 """``tacimag bench policy``: stage-2 training step time and policy query latency.
 
 Built with the simulator presets' shapes and random inputs (no dataset needed).
+For ``*_imag`` the training step is timed as training runs it: on imagined
+tactile precomputed over the dataset (``imagination_samples`` per frame), with
+that one-off cost reported per frame beside it; with ``imagination_samples=0``
+the frozen model runs inside every step, as the paper's code does.
 A *query* is what a robot pays every ``n_action_steps`` control steps: imagine
 the tactile of the 2 observation steps (``*_imag``), encode, and denoise the
 16-step action sequence — 10 DDIM steps (ours, the paper's setting) or 100
@@ -17,7 +21,13 @@ from diffusers import DDPMScheduler
 from tacimag.imagination.bench import _synthetic as synthetic_imagination
 from tacimag.policy.config import TACTILE_CONFIGS, PolicyConfig
 from tacimag.policy.model import DiffusionPolicy, PolicySpec
-from tacimag.policy.tactile import ImaginedTactile, RealTactile, TactileSource
+from tacimag.policy.tactile import (
+    IMAGINED_KEY,
+    ImaginedTactile,
+    PrecomputedImagination,
+    RealTactile,
+    TactileSource,
+)
 from tacimag.timing import median_seconds
 
 CAMERA = {"quick": 96, "paper": 256}
@@ -67,15 +77,35 @@ def _obs(policy: DiffusionPolicy, batch: int, preset: str) -> dict[str, torch.Te
     return obs
 
 
+def _precomputed(policy: DiffusionPolicy, batch: dict, preset: str) -> tuple[DiffusionPolicy, dict,
+                                                                           float]:
+    """The training-time twin of an imagined policy, its batch, and the
+    precomputation's cost per dataset frame (ms)."""
+    online = policy.tactile
+    samples = policy.config.imagination_samples
+    frames = {k: v[:, -1].numpy() for k, v in batch.items() if k in online.model.required_keys}
+    seconds = median_seconds(lambda: online.imagine_frames(frames, samples, seed=0), 1)
+    imagined = online.imagine_frames(frames, samples, seed=0)  # (B, K, ...) one per element
+    trained = copy.copy(policy)
+    trained.tactile = PrecomputedImagination(online.modality)
+    t = policy.config.n_obs_steps
+    batch = {**batch, IMAGINED_KEY: torch.as_tensor(imagined)[:, None].expand(
+        -1, t, *imagined.shape[1:]).contiguous()}
+    return trained, batch, 1e3 * seconds / len(frames[online.model.required_keys[0]])
+
+
 def bench_one(tactile: str, preset: str = "quick", train_repeats: int = 3,
               query_repeats: int = 10) -> dict:
     policy = _policy(tactile, preset)
     batch = _obs(policy, policy.config.batch_size, preset)
+    trained, precompute_ms = policy, None
+    if isinstance(policy.tactile, ImaginedTactile) and policy.config.imagination_samples > 0:
+        trained, batch, precompute_ms = _precomputed(policy, batch, preset)
     optimizer = torch.optim.AdamW([p for p in policy.parameters() if p.requires_grad], lr=1e-4)
 
     def train_step():
-        policy.train()
-        loss = policy.compute_loss(batch)
+        trained.train()
+        loss = trained.compute_loss(batch)
         loss.backward()
         optimizer.step()
         optimizer.zero_grad(set_to_none=True)
@@ -84,6 +114,7 @@ def bench_one(tactile: str, preset: str = "quick", train_repeats: int = 3,
            "params_m": sum(p.numel() for p in policy.parameters()) / 1e6,
            "torch_threads": torch.get_num_threads()}
     row["train_step_ms"] = 1e3 * median_seconds(train_step, train_repeats)
+    row["precompute_ms_per_frame"] = precompute_ms
     policy.eval()
     one = {k: v[:1] for k, v in _obs(policy, 1, preset).items() if k != "action"}
     threads = torch.get_num_threads()
@@ -106,10 +137,12 @@ def bench_policy(tactiles=tuple(TACTILE_CONFIGS), presets=("quick",)) -> list[di
 
 def format_bench_policy(rows: list[dict]) -> str:
     lines = [f"{'preset':<7}{'tactile':<10}{'params(M)':>10}{'train step':>12}"
-             f"{'query DDIM10':>14}{'query DDPM100':>15}   (ms; train batch "
-             f"{rows[0]['batch_size']}; queries at batch 1, 1 thread)"]
+             f"{'imagine/frame':>15}{'query DDIM10':>14}{'query DDPM100':>15}   (ms; train "
+             f"batch {rows[0]['batch_size']}; imagine/frame: the one-off precomputation of "
+             "*_imag; queries at batch 1, 1 thread)"]
     for r in rows:
+        pre = r.get("precompute_ms_per_frame")
         lines.append(f"{r['preset']:<7}{r['tactile']:<10}{r['params_m']:>10.2f}"
-                     f"{r['train_step_ms']:>12.0f}{r['query_ms_ddim10']:>14.1f}"
-                     f"{r['query_ms_ddpm100']:>15.1f}")
+                     f"{r['train_step_ms']:>12.0f}{'-' if pre is None else f'{pre:.1f}':>15}"
+                     f"{r['query_ms_ddim10']:>14.1f}{r['query_ms_ddpm100']:>15.1f}")
     return "\n".join(lines)

@@ -56,8 +56,12 @@ class PolicyConfig:
             1,500 steps: ``sample`` replays 4/5 of its own initial states with
             open-loop error 0.03-0.09, ``epsilon`` 0/5 with errors above the
             mean-action baseline (docs/results.md).
-        Imagined tactile is generated online, for every observation step of
-        every batch, at training and at rollout, as in the paper.
+        imagination_samples: for ``*_imag`` training, how many imagined
+            samples of every dataset frame the frozen model draws once, in
+            large batches, before training (each training batch picks one per
+            frame); 0 runs the frozen model on every batch, as the paper's
+            code does. Rollouts and deployment always imagine online, from
+            cameras and proprioception only.
     Training:
         steps, batch_size, lr, weight_decay, warmup_steps, ema_power,
         mixed_precision, val_every, checkpoint_every, keep_checkpoints (the
@@ -78,6 +82,7 @@ class PolicyConfig:
     num_train_timesteps: int = 100
     num_inference_steps: int = 10
     prediction_type: str = "sample"
+    imagination_samples: int = 4
 
     steps: int = 2000
     batch_size: int = 64
@@ -99,6 +104,7 @@ class PolicyConfig:
     @classmethod
     def paper(cls, tactile: str = "vision", **overrides) -> PolicyConfig:
         base = cls(tactile=tactile, encoder="resnet18", image_size=None, prediction_type="epsilon",
+                   imagination_samples=0,
                    tactile_image_size=(120, 160),
                    down_dims=(256, 512, 1024), steps=100000, lr=1e-4, warmup_steps=500,
                    mixed_precision="bf16", val_every=5000, checkpoint_every=5000)
@@ -120,14 +126,35 @@ class PolicyConfig:
         return TACTILE_CONFIGS[self.tactile][1]
 
     def validate(self) -> None:
+        """Refuse impossible settings (ValueError, one line) before anything is built."""
+        from tacimag.models.validation import (
+            check_diffusion_fields,
+            check_float,
+            check_int,
+            check_ints,
+            check_training_fields,
+        )
+
         if self.tactile not in TACTILE_CONFIGS:
             raise ValueError(f"--tactile must be one of {', '.join(TACTILE_CONFIGS)}, "
                              f"got {self.tactile!r}")
+        check_float("crop", self.crop, above=0.0, at_most=1.0)
+        if self.image_size is not None:
+            check_ints("image_size", self.image_size, length=2)
+        check_ints("tactile_image_size", self.tactile_image_size, length=2)
+        check_int("n_obs_steps", self.n_obs_steps, 1)
+        check_int("horizon", self.horizon, 1)
+        check_int("n_action_steps", self.n_action_steps, 1)
+        check_ints("down_dims", self.down_dims)
+        check_diffusion_fields(self)
+        check_training_fields(self)
         if not 1 <= self.n_action_steps <= self.horizon:
             raise ValueError("n_action_steps must be in 1..horizon")
         if self.horizon % 2 ** (len(self.down_dims) - 1):
             raise ValueError(f"horizon {self.horizon} must be divisible by "
                              f"{2 ** (len(self.down_dims) - 1)} for down_dims {self.down_dims}")
+        if self.imagination_samples < 0:
+            raise ValueError(f"imagination_samples must be >= 0, got {self.imagination_samples}")
         if self.prediction_type not in ("epsilon", "sample"):
             raise ValueError("prediction_type must be 'epsilon' or 'sample'")
         if self.mixed_precision not in ("no", "bf16"):

@@ -13,11 +13,15 @@ steps); a source returns tactile in dataset units, ``(B, T, *tactile_shape)``
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 from tacimag.imagination.config import DATASET_KEY
 
 TACTILE_PREFIX = "tactile_"
+# observation key of precomputed imagined tactile (no ``tactile_`` prefix: it is
+# not a sensor reading)
+IMAGINED_KEY = "imagined_tactile"
 
 
 def strip_tactile(obs: dict, allowed: tuple[str, ...]) -> dict:
@@ -78,3 +82,53 @@ class ImaginedTactile(TactileSource):
         if self.modality == "tacrgb":
             tactile = tactile.round().to(torch.uint8)
         return tactile.reshape(b, t, *tactile.shape[1:]).to(device)
+
+    @torch.no_grad()
+    def imagine_frames(self, frames: dict[str, np.ndarray], samples: int, seed: int,
+                       batch_size: int = 256, progress=None) -> np.ndarray:
+        """Imagine the tactile of every frame of a dataset, ``samples`` times.
+
+        frames: the model's required keys as (N, ...) arrays. Returns
+        (N, samples, *tactile_shape) in dataset units: what this source would
+        give for each frame, drawn ``samples`` times (different initial noise).
+        """
+        keys = self.model.required_keys
+        n = len(frames[keys[0]])
+        generator = torch.Generator().manual_seed(seed)
+        out = None
+        for start in range(0, n, batch_size):
+            rows = slice(start, min(n, start + batch_size))
+            chunk = {k: np.repeat(frames[k][rows], samples, axis=0) for k in keys}
+            imagined = self.model.imagine(chunk, self.num_steps, generator)
+            imagined = imagined.reshape(-1, samples, *imagined.shape[1:])
+            if out is None:
+                out = np.empty((n, samples, *imagined.shape[2:]), imagined.dtype)
+            out[rows] = imagined
+            if progress is not None:
+                progress(rows.stop - rows.start)
+        return out
+
+
+class PrecomputedImagination(TactileSource):
+    """Imagined tactile computed beforehand by :meth:`ImaginedTactile.imagine_frames`.
+
+    A training-time stand-in for :class:`ImaginedTactile`: the frozen model is
+    run once over the dataset in large batches (cheap per sample) instead of on
+    every batch. Each observation carries its frame's K imagined samples under
+    ``IMAGINED_KEY`` (B, T, K, ...); the source picks one at random per element,
+    so the policy sees the model's sampling spread as the online source gives
+    it. Rollouts and deployment always run the frozen model online.
+    """
+
+    reads = ()
+
+    def __init__(self, modality: str):
+        self.modality = modality
+
+    def __call__(self, obs: dict, generator: torch.Generator | None = None):
+        stored = obs[IMAGINED_KEY]  # (B, T, K, ...)
+        b, t, k = stored.shape[:3]
+        pick = torch.randint(0, k, (b, t), generator=generator).to(stored.device)
+        index = pick.reshape(b, t, 1, *([1] * (stored.dim() - 3)))
+        index = index.expand(b, t, 1, *stored.shape[3:])
+        return stored.gather(2, index).squeeze(2)

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from tqdm import tqdm
 
 from tacimag.data.frames import load_frames, split_episodes, state_keys
 from tacimag.data.sequences import SequenceSampler
@@ -23,6 +24,7 @@ from tacimag.models.training import TrainSettings, check_run_folder, run_trainin
 from tacimag.policy.config import PolicyConfig
 from tacimag.policy.model import DiffusionPolicy, fit_policy_spec
 from tacimag.policy.pretrained import file_sha256, make_tactile_source, save_policy
+from tacimag.policy.tactile import IMAGINED_KEY, PrecomputedImagination
 
 
 def check_imagination_matches(source, store: EpisodeStore, camera: str) -> None:
@@ -75,21 +77,34 @@ def train_policy(data: str, out: str, config: PolicyConfig, imagination: str | N
     frames = load_frames(store, [*obs_keys, "action"], all_ids)
     train_rows = np.isin(frames["episode"], train_ids)
     fit_frames = {k: v[train_rows] for k, v in frames.items()}
+    data_arrays = {k: frames[k] for k in [*obs_keys, "action"]}
+    training_source = source
     tactile_values = None
-    if config.modality is not None:
-        if config.source == "real":
-            tactile_values = fit_frames[tactile_key]
-        else:  # statistics of what the policy will actually see: imagined tactile
+    if config.modality is not None and config.source == "real":
+        tactile_values = fit_frames[tactile_key]
+    elif config.source == "imagined":
+        # statistics of what the policy will actually see: imagined tactile
+        if config.imagination_samples > 0:
+            bar = tqdm(total=len(frames["action"]), desc="imagine the dataset's tactile",
+                       unit="frame", disable=not progress)
+            imagined = source.imagine_frames({k: frames[k] for k in source.model.required_keys},
+                                             config.imagination_samples, config.seed,
+                                             progress=bar.update)
+            bar.close()
+            data_arrays[IMAGINED_KEY] = imagined
+            obs_keys = [camera, *keys_state, IMAGINED_KEY]
+            training_source = PrecomputedImagination(config.modality)
+            tactile_values = imagined[train_rows].reshape(-1, *imagined.shape[2:])
+        else:
             sample = {k: torch.as_tensor(fit_frames[k][:: max(1, train_rows.sum() // 256)])
                       for k in source.model.required_keys}
             tactile_values = source({k: v[:, None] for k, v in sample.items()},
                                     torch.Generator().manual_seed(config.seed))[:, 0].numpy()
     spec = fit_policy_spec(store.attrs.get("task", "unknown"), camera, keys_state, fit_frames,
                            config.modality, tactile_values)
-    policy = DiffusionPolicy(config, spec, source)
+    policy = DiffusionPolicy(config, spec, training_source)
 
     episode_ends = np.cumsum([len(store.episode(i, keys=["action"])["action"]) for i in all_ids])
-    data_arrays = {k: frames[k] for k in [*obs_keys, "action"]}
     train_sampler = SequenceSampler(data_arrays, episode_ends, obs_keys, n_obs=config.n_obs_steps,
                                     horizon=config.horizon, episodes=train_ids)
     val_sampler = (SequenceSampler(data_arrays, episode_ends, obs_keys, n_obs=config.n_obs_steps,

@@ -114,6 +114,11 @@ _INTERCEPT_RAMP_BINS: dict[str, int | None] = {
 #: (measured break-even of the two paths on a 2-core machine).
 _SPARSE_FRACTION = 0.3
 
+#: Deepest press :func:`shade_height_map` accepts, in mm. GelSight gel pads are a
+#: few mm thick and Taxim presses at most ~2 mm; a deeper map is not a gel surface
+#: (typically one in micrometres, or far outside float32's range).
+MAX_PRESS_MM = 10.0
+
 
 def _calibration_dir(name: str) -> Path:
     """Folder ``taxim/calib/<name>`` of the installed ``taxim`` package."""
@@ -483,17 +488,40 @@ def _validate_shape(height_mm) -> np.ndarray:
     return h
 
 
+def _validate_heights(h: np.ndarray) -> np.ndarray:
+    """Refuse heights that are not a pressed gel surface: non-finite, > 0 or < -MAX_PRESS_MM."""
+    if not np.isfinite(h).all():
+        raise ValueError(
+            "Height map contains NaN or infinite values; heights must be finite (mm)."
+        )
+    top, bottom = float(h.max()), float(h.min())
+    if top > 0:
+        raise ValueError(
+            f"Height map has positive heights (up to {top:g} mm); heights must be <= 0 mm "
+            "(0 = undeformed gel surface, negative = pressed into the gel)."
+        )
+    if bottom < -MAX_PRESS_MM:
+        raise ValueError(
+            f"Height map goes down to {bottom:g} mm; a gel cannot be pressed deeper than "
+            f"{MAX_PRESS_MM:g} mm (are the heights in mm?)."
+        )
+    return h
+
+
 def shade_height_map(height_mm: np.ndarray, calibration: str = "gelsight") -> np.ndarray:
     """Render the TacRGB image of a gel height map.
 
     ``height_mm`` is ``H x W`` at any resolution and covers the whole field of view.
     Values are in mm: 0 is the undeformed gel surface and negative values are pressed
     into the gel. Returns uint8 ``H x W x 3`` RGB. A zero map gives exactly
-    :func:`background`. One cached :class:`TactileShader` per shape and calibration
+    :func:`background`. ValueError for a map that is not a gel surface: NaN or
+    infinite values, heights above 0 (the gel cannot rise above its surface) or
+    below ``-MAX_PRESS_MM`` (deeper than any gel pad is thick; often a map in
+    other units than mm). One cached :class:`TactileShader` per shape and calibration
     is reused, so do not call this from several threads at once; give each thread
     its own :class:`TactileShader` instead.
     """
-    h = _validate_shape(height_mm)
+    h = _validate_heights(_validate_shape(height_mm))
     if calibration not in CALIBRATIONS:
         load_calibration(calibration)  # raises the ValueError listing valid names
     return _shader(h.shape[0], h.shape[1], calibration).shade(h)

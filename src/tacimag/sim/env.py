@@ -145,7 +145,8 @@ class TacimagEnv(gym.Env):
         success = bool(self.task.success(self))
         obs = self._observe()
         truncated = self._elapsed >= self.max_episode_steps
-        return obs, float(success), success, truncated, {"success": success}
+        info = {"success": success, **self.task.milestones(self)}
+        return obs, float(success), success, truncated, info
 
     def render(self) -> np.ndarray:
         """The front camera image (gymnasium's ``rgb_array`` mode)."""

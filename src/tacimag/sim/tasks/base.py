@@ -73,6 +73,12 @@ class Task(ABC):
         """Task-specific state worth recording (object poses, identity...)."""
         return {}
 
+    def milestones(self, env: TacimagEnv) -> dict[str, bool]:
+        """Partial successes worth reporting beside ``success`` (e.g. sorting's
+        ``placed``: the ball lies in *a* bowl, right or wrong). Reported in the
+        step ``info`` and by the evaluation."""
+        return {}
+
 
 def move_towards(current: np.ndarray, target: np.ndarray, max_step_m: float,
                  gain: float = 1.0) -> np.ndarray:

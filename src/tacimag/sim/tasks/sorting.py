@@ -110,10 +110,16 @@ class BallSorting(Task):
     def ball_pos(self, env) -> np.ndarray:
         return env.body_pos("ball")
 
-    def success(self, env) -> bool:
+    def _in_bowl(self, env, bowl: str) -> bool:
         ball = self.ball_pos(env)
-        in_bowl = np.linalg.norm(ball[:2] - BOWLS[self.identity]) < SUCCESS_RADIUS
-        return bool(in_bowl and ball[2] < 0.03)
+        return bool(np.linalg.norm(ball[:2] - BOWLS[bowl]) < SUCCESS_RADIUS and ball[2] < 0.03)
+
+    def success(self, env) -> bool:
+        return self._in_bowl(env, self.identity)
+
+    def milestones(self, env) -> dict[str, bool]:
+        # the motion (a ball in either bowl) apart from the decision (the right bowl)
+        return {"placed": any(self._in_bowl(env, bowl) for bowl in BOWLS)}
 
     def privileged_state(self, env) -> dict[str, np.ndarray]:
         return {
