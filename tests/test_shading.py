@@ -234,3 +234,22 @@ def test_missing_taxim_names_the_install_command(monkeypatch):
     monkeypatch.setattr(shading.importlib.util, "find_spec", lambda name: None)
     with pytest.raises(FileNotFoundError, match="pip install --no-deps taxim"):
         shading._calibration_dir("gelsight")
+
+
+@pytest.mark.parametrize("value, expected", [
+    (1e300, "positive heights"), (0.5, "positive heights"), (1e-6, "positive heights"),
+    (-1e300, "deeper than"), (-50.0, "deeper than"),
+])
+def test_impossible_heights_raise(value, expected):
+    """Heights above the gel surface or absurdly deep are refused, not shaded to garbage."""
+    h = np.zeros((60, 80))
+    h[10:20, 20:30] = value
+    with pytest.raises(ValueError, match=expected):
+        shade_height_map(h)
+
+
+def test_deepest_allowed_press_shades():
+    h = np.zeros((60, 80))
+    h[20:40, 30:50] = -shading.MAX_PRESS_MM
+    img = shade_height_map(h)
+    assert img.dtype == np.uint8 and not np.array_equal(img, background(60, 80))

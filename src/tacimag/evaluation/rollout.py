@@ -86,6 +86,10 @@ def evaluate_policy(run_dir: str, checkpoints: int = 10, inits: int = 50, worker
     from tacimag.models.checkpoint import CheckpointError, write_json
     from tacimag.policy.pretrained import policy_checkpoints, read_policy_config
 
+    for name, value, least in (("checkpoints", checkpoints, 1), ("inits", inits, 1),
+                               ("workers", workers, 1), ("videos", videos, 0)):
+        if not isinstance(value, int) or value < least:
+            raise ValueError(f"{name} must be an integer >= {least}, got {value!r}")
     meta = read_policy_config(run_dir)
     kept = policy_checkpoints(run_dir)
     if not kept:

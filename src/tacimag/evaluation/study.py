@@ -38,9 +38,11 @@ class StudySettings:
 
     episodes: int = 50
     imagination_steps: int = 1500
-    policy_steps: int = 800
+    # 4,000 steps at batch 32: sorting's vision and ff_real policies have
+    # plateaued by 3,000 (docs/results.md); ~11 min a policy on one core
+    policy_steps: int = 4000
     policy_batch_size: int = 32
-    checkpoint_every: int = 100
+    checkpoint_every: int = 500
     eval_checkpoints: int = 3
     eval_inits: int = 20
     workers: int = 2

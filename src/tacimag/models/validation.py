@@ -63,8 +63,8 @@ def check_training_fields(config) -> None:
     check_float("weight_decay", config.weight_decay, at_least=0.0)
     check_int("warmup_steps", config.warmup_steps, 0)
     check_float("ema_power", config.ema_power, above=0.0)
-    check_int("val_every", config.val_every, 1)
     check_int("checkpoint_every", config.checkpoint_every, 1)
+    check_int("val_every", config.val_every, 1)
     if hasattr(config, "keep_checkpoints"):
         check_int("keep_checkpoints", config.keep_checkpoints, 1)
     check_float("val_fraction", config.val_fraction, at_least=0.0, below=1.0)

@@ -290,8 +290,10 @@ class TacimagEnv(gym.Env):
             raise RuntimeError("cameras are off (render_cameras=False)")
         self._camera_renderer.update_scene(self.data, name, self._camera_option)
         image = self._camera_renderer.render()
-        if name == "front" and self.task.front_brightness != 1.0:
-            image = (image.astype(np.float32) * self.task.front_brightness).astype(np.uint8)
+        brightness = {"front": self.task.front_brightness,
+                      "wrist": self.task.wrist_brightness}.get(name, 1.0)
+        if brightness != 1.0:
+            image = (image.astype(np.float32) * brightness).astype(np.uint8)
         return image
 
     def pad_wrench(self, sensor: _TactileSensor) -> tuple[float, np.ndarray, np.ndarray]:

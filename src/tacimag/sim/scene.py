@@ -39,6 +39,7 @@ FINGER_KP = 1000.0  # N/m; with FINGER_FORCE this squeezes at most 8 N
 FINGER_FORCE = 8.0
 GRIPPER_MASS = 0.5
 
+GROUP_VISUAL = 2
 GROUP_TACTILE = 4
 
 
@@ -116,7 +117,7 @@ def build_mjcf(config: SimConfig, task: TaskScene) -> str:
       <geom group="0" condim="4" friction="0.8 0.02 0.001"/>
     </default>
     <default class="visual">
-      <geom group="2" contype="0" conaffinity="0" density="0"/>
+      <geom group="{GROUP_VISUAL}" contype="0" conaffinity="0" density="0"/>
     </default>
     <default class="collision">
       <geom group="3" condim="4" friction="0.8 0.02 0.001"/>

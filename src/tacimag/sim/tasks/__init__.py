@@ -7,7 +7,7 @@ from tacimag.sim.tasks.bulb import BulbInstallation
 from tacimag.sim.tasks.gear import GearAssembly
 from tacimag.sim.tasks.pih import PegInHole
 from tacimag.sim.tasks.plug import PlugInsertion
-from tacimag.sim.tasks.sorting import BallSorting
+from tacimag.sim.tasks.sorting import BallSorting, BallSortingBlind
 from tacimag.sim.tasks.usb import UsbInsertion
 
 TASKS: dict[str, type[Task]] = {
@@ -17,6 +17,7 @@ TASKS: dict[str, type[Task]] = {
     "gear": GearAssembly,
     "bulb": BulbInstallation,
     "sorting": BallSorting,
+    "sorting_blind": BallSortingBlind,
 }
 
 __all__ = ["TASKS", "Expert", "Task"]

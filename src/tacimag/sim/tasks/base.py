@@ -46,8 +46,9 @@ class Task(ABC):
     #: whether the action has a 7th element, the gripper command
     uses_gripper: bool = False
     max_episode_steps: int = 150
-    #: scale applied to the front camera image (0.5 = the paper's dim light)
+    #: scale applied to the camera images (0.5 = the paper's dim light)
     front_brightness: float = 1.0
+    wrist_brightness: float = 1.0
 
     @abstractmethod
     def scene(self) -> TaskScene:

@@ -1,11 +1,19 @@
 """``sorting``: put a golf ball or a ping-pong ball into its bowl, under dim light.
 
-Both balls are 40 mm across and look the same (white) to the cameras; the
-front camera's image is further scaled by 0.5 (the paper's dim light). Only
-touch tells them apart: the golf ball (46 g) has ~330 dimples, 3.6 mm across and
-0.3 mm deep, that exist as tactile geometry (what the gel feels); the ping-pong
-ball (2.7 g) is smooth. Golf balls go to the bowl on +y, ping-pong balls to the
-bowl on -y. The identity is random per episode, the ball's position too.
+Both balls are 40 mm across and white; both cameras' images are scaled by 0.5
+(the paper's dim light). The golf ball (46 g) has ~330 dimples, 3.6 mm across
+and 0.3 mm deep; the ping-pong ball (2.7 g) is smooth. Golf balls go to the bowl
+on +y, ping-pong balls to the bowl on -y. The identity is random per episode,
+the ball's position too. Two variants:
+
+* ``sorting`` (as in the paper): the dimples are also visual geometry, so the
+  dim cameras show them as faint, low-contrast shading of a few pixels; touch
+  shows them plainly (a dense texture on the gel). The information is in the
+  image but hard to use: the case imagined touch is meant for.
+* ``sorting_blind`` (a control): the cameras see one smooth white sphere
+  whatever the ball; only touch tells them apart. Imagined touch, generated
+  from the cameras and proprioception, cannot know the identity here: if it
+  beats vision, something leaks.
 
 Success: the ball rests (centre below 30 mm) within 35 mm of the centre of its
 own bowl.
@@ -19,7 +27,7 @@ from __future__ import annotations
 import numpy as np
 
 from tacimag.sim.meshes import dimpled_sphere, smooth_sphere, to_binary_stl
-from tacimag.sim.scene import GROUP_TACTILE, TaskScene
+from tacimag.sim.scene import GROUP_TACTILE, GROUP_VISUAL, TaskScene
 from tacimag.sim.tasks.base import (
     Expert,
     Task,
@@ -62,10 +70,17 @@ def _bowl(name: str, xy: np.ndarray, rgba: str) -> str:
 
 class BallSorting(Task):
     name = "sorting"
-    camera = "front"
+    # the wrist camera: the ball is a few pixels in the dim front view (measured:
+    # vision policies on the front camera placed 1/80 balls, on the wrist camera
+    # 85-95%; docs/results.md)
+    camera = "wrist"
     uses_gripper = True
     max_episode_steps = 160
     front_brightness = 0.5
+    wrist_brightness = 0.5
+    #: the golf ball's dimples are visible to the cameras (``sorting``) or not
+    #: (``sorting_blind``)
+    visible_dimples = True
 
     def scene(self) -> TaskScene:
         meshes = {
@@ -82,6 +97,8 @@ class BallSorting(Task):
             friction="0.8 0.02 0.002"/>
       <geom class="visual" name="ball_visual" type="sphere" size="{BALL_RADIUS}"
             rgba="0.92 0.92 0.9 1"/>
+      <geom class="visual" name="ball_visual_golf" type="mesh" mesh="golf"
+            rgba="0.92 0.92 0.9 1" group="{HIDDEN_GROUP}"/>
       <geom class="tactile" name="ball_golf" type="mesh" mesh="golf"/>
       <geom class="tactile" name="ball_pingpong" type="mesh" mesh="pingpong"/>
     </body>"""
@@ -99,6 +116,9 @@ class BallSorting(Task):
             raise ValueError(f"ball must be one of {sorted(MASS)}, got {self.identity!r}")
         for kind in MASS:
             m.geom(f"ball_{kind}").group = GROUP_TACTILE if kind == self.identity else HIDDEN_GROUP
+        dimpled = self.visible_dimples and self.identity == "golf"
+        m.geom("ball_visual_golf").group = GROUP_VISUAL if dimpled else HIDDEN_GROUP
+        m.geom("ball_visual").group = HIDDEN_GROUP if dimpled else GROUP_VISUAL
         ball = m.body("ball")
         ball.mass = MASS[self.identity]
         ball.inertia = INERTIA[self.identity] * MASS[self.identity] * BALL_RADIUS**2
@@ -129,6 +149,13 @@ class BallSorting(Task):
 
     def expert(self, env, rng: np.random.Generator) -> Expert:
         return BallSortingExpert(self, env, rng)
+
+
+class BallSortingBlind(BallSorting):
+    """The control: the cameras see the same smooth sphere for both balls."""
+
+    name = "sorting_blind"
+    visible_dimples = False
 
 
 class BallSortingExpert(Expert):
