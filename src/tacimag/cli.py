@@ -225,21 +225,6 @@ def cmd_demo(args) -> int:
     return 0
 
 
-def _check_imagination_folder(path: str) -> None:
-    """``--imagination`` names an existing folder holding an imagination model."""
-    from tacimag.models.errors import CheckpointError
-
-    folder = Path(path)
-    if not folder.exists():
-        raise CheckpointError(f"--imagination {path}: no such folder")
-    if not folder.is_dir():
-        raise CheckpointError(f"--imagination {path}: is a file, not an imagination model "
-                              "folder (the --out of train-imagination)")
-    if not (folder / "model.safetensors").is_file():
-        raise CheckpointError(f"--imagination {path}: holds no model.safetensors, so it is not "
-                              "an imagination model folder (the --out of train-imagination)")
-
-
 def _check_at_least(args, minimums: dict[str, int]) -> None:
     """Each integer option ``--name`` is at least its minimum."""
     for name, minimum in minimums.items():
@@ -262,7 +247,9 @@ def cmd_train_policy(args) -> int:
     config = PolicyConfig.preset(args.preset, args.tactile, **overrides)
     config.validate()
     if args.imagination is not None:
-        _check_imagination_folder(args.imagination)
+        from tacimag.imagination.pretrained import check_model_folder
+
+        check_model_folder(args.imagination, "--imagination ")
     out = train_policy(args.data, args.out, config, imagination=args.imagination)
     print(f"policy run: {out}")
     return 0

@@ -27,6 +27,19 @@ KIND = "tacimag.imagination"
 FORMAT_VERSION = 1
 
 
+def check_model_folder(path: str | Path, label: str = "") -> None:
+    """``path`` is an existing folder holding an imagination model (CheckpointError if not)."""
+    folder = Path(path)
+    if not folder.exists():
+        raise CheckpointError(f"{label}{path}: no such folder")
+    if not folder.is_dir():
+        raise CheckpointError(f"{label}{path}: is a file, not an imagination model "
+                              "folder (the --out of train-imagination)")
+    if not (folder / "model.safetensors").is_file():
+        raise CheckpointError(f"{label}{path}: holds no model.safetensors, so it is not "
+                              "an imagination model folder (the --out of train-imagination)")
+
+
 def save_pretrained(model: TactileImagination, folder: str | Path, extra: dict) -> None:
     folder = Path(folder)
     write_tensors(dict(model.state_dict()), folder / "model.safetensors")

@@ -19,6 +19,7 @@ from tacimag.data.frames import load_frames, split_episodes, state_keys
 from tacimag.data.sequences import SequenceSampler
 from tacimag.data.store import DatasetError, EpisodeStore
 from tacimag.imagination.config import DATASET_KEY
+from tacimag.imagination.pretrained import check_model_folder
 from tacimag.models.checkpoint import CheckpointError, write_tensors
 from tacimag.models.training import TrainSettings, check_run_folder, run_training
 from tacimag.policy.config import PolicyConfig
@@ -50,6 +51,7 @@ def train_policy(data: str, out: str, config: PolicyConfig, imagination: str | N
     if config.source == "imagined":
         if imagination is None:
             raise ValueError(f"--tactile {config.tactile} needs --imagination MODEL")
+        check_model_folder(imagination)
         imagination_meta = {"path": str(Path(imagination).resolve()),
                             "sha256": file_sha256(Path(imagination) / "model.safetensors")}
     identity = {"data": str(Path(data).resolve()), "config": config.to_dict(),
