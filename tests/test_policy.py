@@ -203,3 +203,13 @@ def test_unknown_tactile_configuration_is_refused():
     with pytest.raises(ValueError, match="--tactile"):
         PolicyConfig.quick("touch").validate()
 
+
+
+def test_newcombe_interval_known_values():
+    from tacimag.evaluation.rollout import newcombe_interval
+
+    # Newcombe (1998), Table II example: 56/70 vs 48/80 -> difference 0.2, [0.0524, 0.3339]
+    low, high = newcombe_interval(56, 70, 48, 80)
+    assert (round(low, 4), round(high, 4)) == (0.0524, 0.3339)
+    low, high = newcombe_interval(10, 20, 10, 20)
+    assert low < 0 < high

@@ -62,7 +62,8 @@ TASK_GROUPS: dict[str, tuple[str, ...]] = {
     "texture-sensitive": ("sorting",),
 }
 TASK_LABELS = {"usb": "USB insertion", "plug": "Power-plug insertion", "pih": "Peg-in-hole",
-               "gear": "Gear assembly", "bulb": "Bulb installation", "sorting": "Ball sorting"}
+               "gear": "Gear assembly", "bulb": "Bulb installation", "sorting": "Ball sorting",
+               "sorting_blind": "Ball sorting, blind (control)"}
 CONFIG_ORDER = ("vision", "rgb_real", "ff_real", "rgb_imag", "ff_imag")
 CONFIG_LABELS = {"vision": "Vision", "rgb_real": "Vision + TacRGB", "ff_real": "Vision + TacFF",
                  "rgb_imag": "Vision + TacRGB (imag.)", "ff_imag": "Vision + TacFF (imag.)"}
@@ -116,6 +117,7 @@ class SeedResult:
     inits: int | None
     duration_s: float | None
     videos: list[Path]
+    milestones: dict[str, int] = field(default_factory=dict)  # name -> rollouts that reached it
 
 
 @dataclass
@@ -214,7 +216,9 @@ def _seed_result(seed: int, seed_dir: Path, ev: dict, warnings: list[str]) -> Se
         n_rollouts=n if isinstance(n, int) else None,
         checkpoints=len(checkpoints) if isinstance(checkpoints, list) else None,
         inits=ev.get("inits") if isinstance(ev.get("inits"), int) else None,
-        duration_s=_number(ev.get("duration_s")), videos=videos)
+        duration_s=_number(ev.get("duration_s")), videos=videos,
+        milestones={k: int(m["successes"]) for k, m in (ev.get("milestones") or {}).items()
+                    if isinstance(m, dict) and isinstance(m.get("successes"), int)})
 
 
 def read_study(study_dir: str | os.PathLike) -> Study:
@@ -528,6 +532,47 @@ def improvements(study: Study) -> dict[str, dict[str, tuple[float | None, float 
             row[config] = (ours, paper, len(both))
         out[g] = row
     return out
+
+
+def difference_table(study: Study) -> Table:
+    """Per task: each configuration's success minus Vision's, pooled over seeds, with
+    Newcombe's 95% interval of the difference; plus any task milestones (placed)."""
+    from tacimag.evaluation.rollout import newcombe_interval
+
+    rows = []
+    for task in study.tasks:
+        vision = study.cells.get((task, "vision"))
+        base = vision.pooled if vision else None
+        for config in study.configs:
+            cell = study.cells.get((task, config))
+            if cell is None or cell.pooled is None:
+                continue
+            k, n = cell.pooled
+            milestone_counts: dict[str, int] = {}
+            for seed in cell.seeds:
+                for name, hits in seed.milestones.items():
+                    milestone_counts[name] = milestone_counts.get(name, 0) + hits
+            extra = ", ".join(f"{name} {_pct(hits / n)}%" for name, hits in
+                              milestone_counts.items()) or "—"
+            if config == "vision" or base is None:
+                diff = TCell("—")
+                verdict = TCell("—")
+            else:
+                low, high = newcombe_interval(k, n, *base)
+                d = k / n - base[0] / base[1]
+                diff = TCell(f"{100 * d:+.1f}", sub=f"[{100 * low:+.1f}, {100 * high:+.1f}]")
+                verdict = TCell("yes" if low > 0 or high < 0 else "no")
+            rows.append([TCell(TASK_LABELS.get(task, task), kind="label"),
+                         TCell(CONFIG_LABELS.get(config, config), kind="label"),
+                         TCell(f"{_pct(k / n)}", sub=f"{k}/{n}"), TCell(extra), diff, verdict])
+    return Table("Success per task and configuration, and its difference from Vision "
+                 "(percentage points) with Newcombe's 95% interval of the difference.",
+                 ["Task", "Configuration", "Success %", "Milestones", "− Vision (pts)",
+                  "Interval excludes 0"], rows,
+                 notes=["Pooled over seeds, checkpoints and initial states; every "
+                        "configuration of a task is rolled out from the same initial states. "
+                        "Milestones are partial successes (sorting: 'placed' = the ball in "
+                        "either bowl, the motion without the decision)."])
 
 
 def improvement_table(study: Study, gains: dict) -> Table:
@@ -1166,6 +1211,8 @@ def _build_sections(study: Study, *, videos_per_config: int) -> tuple[list[Secti
     s3 = Section("improvement", "3. Improvement over Vision")
     gains = improvements(study)
     path = None
+    if any(cell.pooled for cell in study.cells.values()):
+        s3.blocks.append(difference_table(study))
     if gains and any(v[0] is not None for row in gains.values() for v in row.values()):
         s3.blocks.append(improvement_table(study, gains))
         try:

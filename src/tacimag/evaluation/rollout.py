@@ -31,6 +31,21 @@ def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, flo
     return (max(0.0, centre - half), min(1.0, centre + half))
 
 
+def newcombe_interval(successes_a: int, n_a: int, successes_b: int, n_b: int,
+                      z: float = 1.96) -> tuple[float, float]:
+    """95% interval of the difference p_a - p_b of two independent proportions
+    (Newcombe 1998, method 10: the hybrid score interval from both Wilson
+    intervals). Both intervals excluding zero is not the test; this is."""
+    if n_a == 0 or n_b == 0:
+        return (float("nan"), float("nan"))
+    p_a, p_b = successes_a / n_a, successes_b / n_b
+    low_a, high_a = wilson_interval(successes_a, n_a, z)
+    low_b, high_b = wilson_interval(successes_b, n_b, z)
+    d = p_a - p_b
+    return (d - math.sqrt((p_a - low_a) ** 2 + (high_b - p_b) ** 2),
+            d + math.sqrt((high_a - p_a) ** 2 + (p_b - low_b) ** 2))
+
+
 def rollout(runner, env, init_seed: int, record: bool = False) -> dict:
     """One closed-loop episode from ``env.reset(seed=init_seed)``."""
     from tacimag.evaluation.video import compose_frame
