@@ -48,7 +48,7 @@ def test_a_policy_replays_its_demonstrations_and_predicts_held_out_ones(tmp_path
     assert len(train_ids) == 8 and len(val_ids) == 2
 
     # closed loop from the initial states of its own training demonstrations
-    seeds = [int(store.episode_seed(i)) for i in train_ids]
+    seeds = [int(store.attrs["seeds"][i]) for i in train_ids]
     halves = [seeds[::2], seeds[1::2]]
     with mp.get_context("spawn").Pool(2) as pool:
         outcomes = sum(pool.map(_replay, [(run, h) for h in halves]), [])

@@ -66,6 +66,22 @@ def test_tiny_study_survives_a_kill_and_completes(tmp_path, capsys):
         report = json.loads((root / "pih" / run / "seed0" / "eval.json").read_text())
         assert report["n_rollouts"] == 2
 
+    # the summaries outlive the machine: no weights or data, and the report's
+    # success table rebuilt from them alone is the study's own
+    saved = tmp_path / "results" / "study"
+    assert main(["report", "--study", str(root), "--save-summaries", str(saved)]) == 0
+    names = {p.name for p in saved.rglob("*") if p.is_file()}
+    assert {"study.json", "eval.json", "config.json"} <= names
+    assert not any(n.endswith((".safetensors", ".zarr", ".mp4")) for n in names)
+    assert not (saved / "data").exists()
+    assert main(["report", "--study", str(saved)]) == 0
+
+    def success_table(md: str) -> str:
+        return md.split("## 1.", 1)[1].split("## 2.", 1)[0]
+
+    assert success_table((saved / "report.md").read_text()) == success_table(
+        (root / "report.md").read_text())
+
 
 def test_changed_settings_change_the_hashes_downstream(tmp_path):
     tiny = StudySettings.preset("tiny")

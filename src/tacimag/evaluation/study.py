@@ -274,3 +274,34 @@ def run_study(out: str, tasks: list[str], tactile: list[str], seeds: list[int],
         info["finished"] = _now()
         study_file.write_text(json.dumps(info, indent=2))
     return root
+
+
+# the small files of a study worth keeping in git: what the report is rebuilt from
+SUMMARY_FILES = ("study.json", "eval.json", "metrics.json", "metrics.md", "config.json",
+                 "run.json", "log.jsonl")
+SUMMARY_LIMIT_BYTES = 2_000_000  # per file; weights and datasets never qualify
+
+
+def save_summaries(study_dir: str | Path, out: str | Path) -> list[Path]:
+    """Copy a study's summaries (``SUMMARY_FILES`` and ``units/``), keeping the
+    folder layout, into ``out`` (created; files there are replaced). Weights,
+    datasets, videos and logs of progress bars stay behind. Returns the files written."""
+    import shutil
+
+    root, dest = Path(study_dir), Path(out)
+    if not (root / "study.json").is_file():
+        raise FileNotFoundError(f"{root}: no study.json, so not a study folder")
+    if dest.resolve() == root.resolve():
+        raise ValueError("--save-summaries must name another folder than the study")
+    written = []
+    for path in sorted(root.rglob("*")):
+        rel = path.relative_to(root)
+        if not path.is_file() or rel.parts[0] in ("data", "logs", "figures"):
+            continue
+        keep = path.name in SUMMARY_FILES or rel.parts[0] == "units"
+        if keep and path.stat().st_size <= SUMMARY_LIMIT_BYTES and "checkpoints" not in rel.parts:
+            target = dest / rel
+            target.parent.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(path, target)
+            written.append(target)
+    return written
