@@ -705,7 +705,9 @@ def test_not_a_replay_buffer_raises_dataset_error(tmp_path, make):
 def test_corrupt_chunk_raises_dataset_error_on_read(tmp_path):
     path = tmp_path / "s.zarr"
     write_store(path, [small_episode(0, 3)])
-    (path / "data" / "rgb_wrist" / "1.0.0.0").write_bytes(b"garbage!")
+    chunk = path / "data" / "rgb_wrist" / "1.0.0.0"
+    # garbage of the recorded size: open checks sizes only, so it opens
+    chunk.write_bytes((b"garbage!" * 100)[: chunk.stat().st_size])
     store = EpisodeStore.open(path)  # chunks are read lazily
     store.episode(0, keys=["action"])
     with pytest.raises(DatasetError, match="rgb_wrist"):

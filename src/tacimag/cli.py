@@ -75,11 +75,14 @@ def cmd_info(args) -> int:
     from tacimag.data.collect import expert_success_rate
     from tacimag.data.info import format_info
 
-    store = EpisodeStore.open(args.path)
+    store = EpisodeStore.open(args.path)  # checks that every chunk file is there
+    verified = store.verify() if args.verify else None  # reads and checks every chunk
     info = store.info()
     rate = expert_success_rate(store)
     if rate is not None:
         info["expert_success_rate"] = rate
+    if verified is not None:
+        info["verified"] = verified
     print(json.dumps(info, indent=2) if args.json else format_info(info))
     return 0
 
@@ -206,20 +209,40 @@ def cmd_report(args) -> int:
 
     write_report(args.study)
     print(format_report_summary(args.study))
+    if args.save_summaries:
+        from tacimag.evaluation.study import save_summaries
+
+        written = save_summaries(args.study, args.save_summaries)
+        print(f"saved {len(written)} summary files to {args.save_summaries} "
+              f"(rebuild the report with: tacimag report --study {args.save_summaries})")
     return 0
 
 
+DEMO_TASK, DEMO_TACTILE = "sorting", ["vision", "ff_real"]
+
+
 def cmd_demo(args) -> int:
-    """The main job: a small study (pih; vision, ff_real, ff_imag) and its report."""
+    """The main job: the study's question on one task, small enough for 2 CPU cores.
+
+    Sorting, vision against vision + the real force field, everything trained
+    live: 50 demonstrations, 3,000 policy steps each (both plateau by then,
+    docs/results.md), two units side by side, 3 checkpoints x 20 initial
+    states each. The report's difference table gives touch minus vision with
+    Newcombe's 95% interval.
+    """
     import time
+    from dataclasses import replace
 
     from tacimag.evaluation.study import StudySettings, run_study
 
     size = "tiny" if args.quick else "quick"
+    settings = StudySettings.preset(size)
+    if not args.quick:
+        settings = replace(settings, policy_steps=3000)
     out = args.out or f"runs/demo{'-quick' if args.quick else ''}"
     started = time.time()
-    root = run_study(out, ["pih"], ["vision", "ff_real", "ff_imag"], [0], preset="quick",
-                     jobs=1, settings=StudySettings.preset(size))
+    root = run_study(out, [DEMO_TASK], DEMO_TACTILE, [0], preset="quick", jobs=2,
+                     settings=settings)
     print(f"demo finished in {(time.time() - started) / 60:.1f} min")
     print(f"report: {(root / 'report.html').resolve()}")
     return 0
@@ -296,6 +319,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("info", help="describe a dataset")
     p.add_argument("path")
     p.add_argument("--json", action="store_true")
+    p.add_argument("--verify", action="store_true",
+                   help="read and check every chunk (against its recorded CRC-32)")
     p.set_defaults(func=cmd_info)
 
     p = sub.add_parser("render", help="render an episode: cameras, TacRGB and TacFF side by side")
@@ -376,9 +401,14 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("report", help="write report.md and report.html of a study")
     p.add_argument("--study", required=True)
+    p.add_argument("--save-summaries", metavar="DIR",
+                   help="also copy the study's small summaries (study.json, eval.json, "
+                        "metrics.json, configs, logs; no weights or data) to DIR, e.g. "
+                        "results/<study>, from which the report can be rebuilt")
     p.set_defaults(func=cmd_report)
 
-    p = sub.add_parser("demo", help="the main job: a small study on pih and its report")
+    p = sub.add_parser("demo", help="the main job: does touch help? sorting, vision vs "
+                                    "vision + TacFF, trained live, and its report")
     p.add_argument("--quick", action="store_true", help="a ~2-minute smoke version")
     p.add_argument("--out", help="study folder (default runs/demo or runs/demo-quick)")
     p.set_defaults(func=cmd_demo)

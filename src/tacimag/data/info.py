@@ -53,6 +53,13 @@ def format_info(info: dict[str, Any]) -> str:
             "episodes recorded)",
         )
     row("seeds", _seeds_text(info.get("seeds")))
+    if "chunk_record" in info:
+        row(
+            "chunks",
+            "sizes and CRC-32 recorded (sizes checked at open)"
+            if info["chunk_record"]
+            else "no chunk record (presence checked at open)",
+        )
 
     keys = info.get("keys") or {}
     if not keys:
@@ -74,4 +81,7 @@ def format_info(info: dict[str, Any]) -> str:
         for r in table:
             cells = (cell.ljust(w) for cell, w in zip(r, widths, strict=True))
             lines.append(("  " + "  ".join(cells)).rstrip())
+    verified = info.get("verified")
+    if verified:
+        lines.append(f"verified: {verified['chunks']} chunks of {verified['arrays']} arrays")
     return "\n".join(lines)

@@ -27,7 +27,34 @@ Root attributes (``store.attrs``)
 * ``tacimag_commit``: ``{"episodes": n, "steps": N}``, the commit record (see below);
 * ``episodes_meta``: one dict per committed episode, the ``meta`` given to ``add_episode``;
 * ``seeds`` and ``episode_success``: one entry per committed episode, copied from
-  ``meta["seed"]`` and ``meta["success"]`` (``None`` where an episode did not give one).
+  ``meta["seed"]`` and ``meta["success"]`` (``None`` where an episode did not give one);
+* ``tacimag_chunks``: the chunk record (see "Completeness" below).
+
+Completeness
+------------
+A deleted chunk file reads back as zarr's fill value (zeros), so a store must know which
+chunk files it needs. Each commit records, for every ``data/<key>``, one entry per chunk
+along axis 0 (tacimag arrays are chunked along axis 0 only)::
+
+    "tacimag_chunks": {"version": 1, "arrays": {key: {"rows": R, "sizes": B64, "crc32": B64}}}
+
+``sizes`` and ``crc32`` are base64 strings of little-endian uint32, one per chunk of the
+committed rows (ceil(steps / R) of them): the chunk file's size in bytes (0: no file, because
+zarr does not write a chunk that is all fill value), and the CRC-32 of the chunk's
+*decoded* committed rows (C order, the array's dtype). The record is part of the root
+``.zattrs`` and so is written in the same atomic replace as the commit record.
+
+``open`` (and ``create(..., mode="append")``) lists each array's folder (``os.scandir``,
+one ``stat`` per chunk, no data read) and raises DatasetError, naming the array, the chunk
+and its episodes, when a recorded chunk file is missing or its size differs. The last
+chunk of an array, when it is only partly filled with committed rows, is checked for
+presence only: a killed writer may have rewritten it with uncommitted rows. Stores without
+a record (written before it existed, or by other tools) get a listing-only check that every
+chunk the array's shape and chunk grid call for exists; note that zarr 3 skips all-fill
+chunks, so such a store with an all-zero chunk is refused too. ``verify()`` (``tacimag info
+--verify``) decodes every chunk of the committed rows and compares it with the recorded
+CRC-32 where there is one. Appending to a store without a record first builds one from
+the data on disk (read once).
 
 Atomic commit
 -------------
@@ -73,16 +100,19 @@ Determinism: the same inputs give byte-identical files (no timestamps, fixed cod
 
 from __future__ import annotations
 
+import base64
 import copy
+import itertools
 import json
 import math
 import os
 import re
 import shutil
 import uuid
+import zlib
 from collections.abc import Iterator, Mapping
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
 import numcodecs
 import numpy as np
@@ -100,7 +130,18 @@ _COMMIT_ATTR = "tacimag_commit"
 _EPISODES_META_ATTR = "episodes_meta"
 _SEEDS_ATTR = "seeds"
 _SUCCESS_ATTR = "episode_success"
-_MANAGED_ATTRS = (_SCHEMA_ATTR, _COMMIT_ATTR, _EPISODES_META_ATTR, _SEEDS_ATTR, _SUCCESS_ATTR)
+_CHUNKS_ATTR = "tacimag_chunks"
+_MANAGED_ATTRS = (
+    _SCHEMA_ATTR,
+    _COMMIT_ATTR,
+    _EPISODES_META_ATTR,
+    _SEEDS_ATTR,
+    _SUCCESS_ATTR,
+    _CHUNKS_ATTR,
+)
+_CHUNKS_VERSION = 1
+# verify() reads this many bytes of decoded data at a time (a whole number of chunks)
+_VERIFY_SLAB_BYTES = 64 << 20
 
 _MODES = ("x", "overwrite", "append")
 _KEY_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.\-]*$")
@@ -226,6 +267,87 @@ def _remove_tacimag_store(path: Path) -> None:
     path.rmdir()
 
 
+def _u4_to_b64(values: np.ndarray) -> str:
+    return base64.b64encode(np.asarray(values, dtype="<u4").tobytes()).decode("ascii")
+
+
+def _b64_to_u4(text: Any) -> np.ndarray:
+    if not isinstance(text, str):
+        raise ValueError(f"expected a base64 str, got {type(text).__name__}")
+    raw = base64.b64decode(text.encode("ascii"), validate=True)
+    if len(raw) % 4:
+        raise ValueError("base64 data is not a whole number of uint32")
+    return np.frombuffer(raw, dtype="<u4").astype(np.int64)
+
+
+def _grid_shape(arr: zarr.Array) -> tuple[int, ...]:
+    """The shape of one chunk file of ``arr`` (a shard where the array is sharded)."""
+    shards = getattr(arr, "shards", None)
+    return tuple(int(c) for c in (shards or arr.chunks))
+
+
+def _row_chunk_names(arr: zarr.Array, rows: list[int]) -> list[str]:
+    """Chunk keys of the chunks ``(c, 0, ..., 0)`` for ``c`` in ``rows``."""
+    encode = arr.metadata.encode_chunk_key
+    tail = (0,) * (len(arr.shape) - 1)
+    suffix = encode((0, *tail))[1:]
+    if encode((0, *tail)) == "0" + suffix and encode((12, *tail)) == "12" + suffix:
+        return [f"{c}{suffix}" for c in rows]  # zarr 2 keys: "<c>.0.0.0"
+    return [encode((c, *tail)) for c in rows]
+
+
+def _array_dir(store_path: str, arr: zarr.Array) -> Path:
+    return Path(store_path, *arr.path.split("/"))
+
+
+def _list_chunk_files(folder: Path, nested: bool) -> dict[str, os.DirEntry]:
+    """Chunk files under an array's folder by chunk key (metadata and *.partial left out).
+
+    One ``os.scandir`` per folder; nothing is read or stat-ed. A missing folder lists empty.
+    """
+    out: dict[str, os.DirEntry] = {}
+    todo = [("", os.fspath(folder))]
+    while todo:
+        prefix, d = todo.pop()
+        try:
+            with os.scandir(d) as entries:
+                for e in entries:
+                    name = e.name
+                    if name.startswith(".") or name == "zarr.json" or _PARTIAL_RE.search(name):
+                        continue
+                    if e.is_dir(follow_symlinks=False):
+                        if nested:
+                            todo.append((f"{prefix}{name}/", e.path))
+                    else:
+                        out[prefix + name] = e
+        except FileNotFoundError:
+            continue
+    return out
+
+
+def _entry_size(entry: os.DirEntry | None) -> int:
+    if entry is None:
+        return -1
+    try:
+        return entry.stat().st_size
+    except OSError:
+        return -2
+
+
+def _int_ranges(values: list[int]) -> str:
+    """``[0, 1, 2, 5]`` -> ``"0-2, 5"``."""
+    parts = []
+    for _, group in itertools.groupby(enumerate(sorted(set(values))), lambda t: t[1] - t[0]):
+        run = [v for _, v in group]
+        parts.append(str(run[0]) if len(run) == 1 else f"{run[0]}-{run[-1]}")
+    return ", ".join(parts)
+
+
+def _short(e: BaseException, limit: int = 160) -> str:
+    text = " ".join(f"{type(e).__name__}: {e}".split())
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
 class LazyArray:
     """Read-only view of one ``data/<key>`` array, limited to the committed rows.
 
@@ -331,6 +453,7 @@ class EpisodeStore:
     Read API: ``len(store)`` (committed episodes), ``n_steps``, ``keys()``, ``episode_ends``,
     ``episode(i, keys=None)``, ``get(key)``, ``attrs``, ``info()``, ``is_tacimag``, ``path``.
     Write API (stores from ``create``): ``add_episode(steps, meta=None)``.
+    ``verify()`` decodes every chunk and checks it against the chunk record.
     """
 
     def __init__(self, path: str, root: zarr.Group, *, writable: bool) -> None:
@@ -346,6 +469,8 @@ class EpisodeStore:
         self._meta_group: zarr.Group | None = None
         self._data_group: zarr.Group | None = None
         self._arrays: dict[str, zarr.Array] = {}
+        # key -> {"rows": R, "sizes": int64 array, "crc32": int64 array}; None: no record
+        self._chunk_record: dict[str, dict[str, Any]] | None = None
 
     # ------------------------------------------------------------------ opening
 
@@ -361,6 +486,7 @@ class EpisodeStore:
         root = cls._open_root(spath, read_only=True)
         store = cls(spath, root, writable=False)
         store._load(repairing=False)
+        store._check_chunks()
         return store
 
     @classmethod
@@ -395,6 +521,7 @@ class EpisodeStore:
                 root = cls._open_root(spath, read_only=False)
                 store = cls(spath, root, writable=True)
                 store._load(repairing=True)
+                store._check_chunks()
                 store._check_compatible(user_attrs)
                 store._repair()
                 return store
@@ -423,6 +550,7 @@ class EpisodeStore:
             _EPISODES_META_ATTR: [],
             _SEEDS_ATTR: [],
             _SUCCESS_ATTR: [],
+            _CHUNKS_ATTR: {"version": _CHUNKS_VERSION, "arrays": {}},
         }
         # The root attributes go first: a store cut short while being created is still
         # recognisable as tacimag's, so "overwrite" and "append" can deal with it.
@@ -430,6 +558,7 @@ class EpisodeStore:
         store = cls(spath, root, writable=True)
         store._attrs = copy.deepcopy(full_attrs)
         store._is_tacimag = True
+        store._chunk_record = {}
         store._ensure_layout()
         return store
 
@@ -600,6 +729,310 @@ class EpisodeStore:
                     )
                 arrays[name] = arr
         self._arrays = arrays
+        self._chunk_record = self._parse_chunk_record()
+
+    def _parse_chunk_record(self) -> dict[str, dict[str, Any]] | None:
+        raw = self._attrs.get(_CHUNKS_ATTR)
+        if raw is None:
+            return None
+        if isinstance(raw, dict) and raw.get("version") != _CHUNKS_VERSION:
+            return None  # a record this tacimag does not know: listing-only checks
+        record: dict[str, dict[str, Any]] = {}
+        try:
+            if not isinstance(raw, dict) or not isinstance(raw.get("arrays"), dict):
+                raise ValueError("no 'arrays' dict")
+            for key, entry in raw["arrays"].items():
+                rows = entry.get("rows") if isinstance(entry, dict) else None
+                if not isinstance(rows, int) or isinstance(rows, bool) or rows < 1:
+                    raise ValueError(f"{key}: 'rows' must be a positive int")
+                sizes, crcs = _b64_to_u4(entry.get("sizes")), _b64_to_u4(entry.get("crc32"))
+                if sizes.shape != crcs.shape:
+                    raise ValueError(f"{key}: sizes and crc32 differ in length")
+                record[key] = {"rows": rows, "sizes": sizes, "crc32": crcs}
+        except (ValueError, TypeError, AttributeError) as e:
+            raise DatasetError(self._path, f"corrupt {_CHUNKS_ATTR} attribute: {e}") from e
+        return record
+
+    # ------------------------------------------------------------------ completeness
+
+    def _chunk_span(self, r0: int, r1: int) -> str:
+        """``"rows 10-19, episodes 0-1"`` for the committed rows [r0, r1)."""
+        rows = f"row {r0}" if r1 - r0 == 1 else f"rows {r0}-{r1 - 1}"
+        first = int(np.searchsorted(self._ends, r0, side="right"))
+        last = int(np.searchsorted(self._ends, r1 - 1, side="right"))
+        eps = f"episode {first}" if first == last else f"episodes {first}-{last}"
+        return f"{rows}, {eps}"
+
+    def _episodes_of_rows(self, r0: int, r1: int) -> range:
+        first = int(np.searchsorted(self._ends, r0, side="right"))
+        last = int(np.searchsorted(self._ends, r1 - 1, side="right"))
+        return range(first, last + 1)
+
+    def _chunk_problem(self, key: str, name: str, r0: int, r1: int, what: str) -> str:
+        return f"data/{key} chunk {name} ({self._chunk_span(r0, r1)}) {what}"
+
+    def _record_fits(self, key: str, arr: zarr.Array, entry: dict[str, Any]) -> None:
+        """DatasetError unless ``entry`` describes ``arr`` (chunked along axis 0 only)."""
+        rows, n = entry["rows"], self.n_steps
+        single = all(int(c) >= int(s) for c, s in zip(arr.chunks[1:], arr.shape[1:], strict=True))
+        if int(arr.chunks[0]) != rows or not single or getattr(arr, "shards", None):
+            raise DatasetError(
+                self._path,
+                f"{_CHUNKS_ATTR} records chunks of {rows} rows for data/{key}, but its "
+                f"chunks are {tuple(int(c) for c in arr.chunks)}",
+            )
+        want = -(-n // rows)
+        if entry["sizes"].shape[0] != want:
+            raise DatasetError(
+                self._path,
+                f"{_CHUNKS_ATTR} lists {entry['sizes'].shape[0]} chunks of data/{key}; "
+                f"its {n} committed rows are {want} chunks",
+            )
+
+    def _recorded_chunk_problems(
+        self, key: str, arr: zarr.Array, entry: dict[str, Any]
+    ) -> list[tuple[str, str, int, int, str]]:
+        self._record_fits(key, arr, entry)
+        rows, n = entry["rows"], self.n_steps
+        sizes = entry["sizes"]
+        idx = np.flatnonzero(sizes).tolist()  # size 0: zarr wrote no file (all fill value)
+        names = _row_chunk_names(arr, idx)
+        files = _list_chunk_files(_array_dir(self._path, arr), "/" in names[0] if names else False)
+        # The last chunk may hold uncommitted rows a killed writer added: presence only.
+        last_partial = sizes.shape[0] - 1 if n % rows else -1
+        found = [files.get(name) for name in names]
+        got = [_entry_size(e) for e in found]  # -1: missing, -2: cannot stat
+        if last_partial >= 0 and idx and idx[-1] == last_partial and got[-1] >= 0:
+            got[-1] = int(sizes[last_partial])
+        problems = []
+        for i in np.flatnonzero(np.asarray(got, dtype=np.int64) != sizes[idx]).tolist():
+            c, name, want = idx[i], names[i], int(sizes[idx[i]])
+            if got[i] == -1:
+                what = "is missing"
+            elif got[i] == -2:
+                what = "cannot be stat-ed"
+            else:
+                what = f"has {got[i]} bytes where {want} were written"
+            problems.append((key, name, c * rows, min((c + 1) * rows, n), what))
+        return problems
+
+    def _listed_chunk_problems(
+        self, key: str, arr: zarr.Array
+    ) -> list[tuple[str, str, int, int, str]]:
+        """Without a record: every chunk the committed rows need must exist."""
+        n = self.n_steps
+        grid = _grid_shape(arr)
+        shape = (n, *(int(s) for s in arr.shape[1:]))
+        if any(s == 0 for s in shape):
+            return []
+        counts = [-(-s // g) for s, g in zip(shape, grid, strict=True)]
+        encode = arr.metadata.encode_chunk_key
+        files = _list_chunk_files(_array_dir(self._path, arr), "/" in encode((0,) * len(shape)))
+        problems = []
+        for coords in itertools.product(*(range(k) for k in counts)):
+            name = encode(coords)
+            if name not in files:
+                r0 = coords[0] * grid[0]
+                what = "is missing (the store has no chunk record; zarr also omits all-zero chunks)"
+                problems.append((key, name, r0, min(r0 + grid[0], n), what))
+        return problems
+
+    def _check_chunks(self) -> None:
+        """DatasetError (one line) when a chunk file of the committed rows is missing or
+        has another size than recorded. Lists folders and stats files; reads no data."""
+        if not self.n_steps:
+            return
+        record = self._chunk_record
+        if record is not None:
+            gone = sorted(set(record) - set(self._arrays))
+            if gone:
+                raise DatasetError(
+                    self._path,
+                    f"damaged store: data/{gone[0]} is missing (episodes 0-{len(self) - 1}); "
+                    f"the commit record lists its chunks",
+                )
+        problems: list[tuple[str, str, int, int, str]] = []
+        for key in sorted(self._arrays):
+            arr = self._arrays[key]
+            entry = record.get(key) if record is not None else None
+            if entry is not None:
+                problems += self._recorded_chunk_problems(key, arr, entry)
+            else:
+                problems += self._listed_chunk_problems(key, arr)
+        if not problems:
+            return
+        text = "damaged store: " + self._chunk_problem(*problems[0])
+        if len(problems) > 1:
+            per_key: dict[str, set[int]] = {}
+            for key, _name, r0, r1, _what in problems:
+                per_key.setdefault(key, set()).update(self._episodes_of_rows(r0, r1))
+            text += f"; {len(problems)} damaged chunks in all: " + "; ".join(
+                f"data/{k} episode{'s' if len(v) > 1 else ''} {_int_ranges(sorted(v))}"
+                for k, v in sorted(per_key.items())
+            )
+        raise DatasetError(self._path, text)
+
+    def _row_chunks(self, key: str) -> Iterator[tuple[int, np.ndarray]]:
+        """``(c, committed rows of the c-th chunk row along axis 0)`` for every chunk row,
+        decoded. Reads several chunks at a time; DatasetError names a chunk that fails."""
+        arr = self._arrays[key]
+        n = self.n_steps
+        grid = _grid_shape(arr)
+        r = grid[0]
+        row_bytes = np.dtype(arr.dtype).itemsize * math.prod(int(s) for s in arr.shape[1:])
+        per_slab = max(1, _VERIFY_SLAB_BYTES // max(1, r * row_bytes))
+        for c0 in range(0, -(-n // r), per_slab):
+            lo, hi = c0 * r, min((c0 + per_slab) * r, n)
+            try:
+                slab = np.asarray(arr[lo:hi])
+            except Exception as e:
+                self._raise_undecodable(key, arr, lo, hi, e)
+            for c in range(c0, c0 + -(-(hi - lo) // r)):
+                yield c, slab[c * r - lo : min((c + 1) * r, n) - lo]
+
+    def _raise_undecodable(
+        self, key: str, arr: zarr.Array, lo: int, hi: int, err: Exception
+    ) -> NoReturn:
+        """Find and name the first chunk in rows [lo, hi) that cannot be read."""
+        n = self.n_steps
+        grid = _grid_shape(arr)
+        shape = arr.shape[1:]
+        tails = [range(-(-int(s) // g)) for s, g in zip(shape, grid[1:], strict=True)]
+        for c in range(lo // grid[0], -(-hi // grid[0])):
+            r0, r1 = c * grid[0], min((c + 1) * grid[0], n)
+            for tail in itertools.product(*tails):
+                sel = (slice(r0, r1), *(slice(t * g, (t + 1) * g) for t, g in zip(tail, grid[1:])))
+                try:
+                    arr[sel]
+                except Exception as e:
+                    name = arr.metadata.encode_chunk_key((c, *tail))
+                    raise DatasetError(
+                        self._path,
+                        "damaged store: "
+                        + self._chunk_problem(key, name, r0, r1, f"cannot be decoded: {_short(e)}"),
+                    ) from e
+        raise DatasetError(
+            self._path, f"damaged store: cannot read data/{key} rows {lo}-{hi - 1}: {_short(err)}"
+        ) from err
+
+    def _build_chunk_entry(self, key: str) -> dict[str, Any]:
+        """The record of data/<key>'s committed chunks, from the files (read once)."""
+        arr = self._arrays[key]
+        rows = int(arr.chunks[0])
+        entry = {
+            "rows": rows,
+            "sizes": np.zeros(-(-self.n_steps // rows), np.int64),
+            "crc32": np.zeros(-(-self.n_steps // rows), np.int64),
+        }
+        self._record_fits(key, arr, entry)
+        dtype = np.dtype(arr.dtype)
+        for c, block in self._row_chunks(key):
+            entry["crc32"][c] = zlib.crc32(np.ascontiguousarray(block, dtype=dtype))
+            entry["sizes"][c] = self._chunk_file_size(arr, c)
+        return entry
+
+    def _chunk_file_size(self, arr: zarr.Array, c: int) -> int:
+        name = arr.metadata.encode_chunk_key((c, *(0,) * (len(arr.shape) - 1)))
+        try:
+            size = os.stat(_array_dir(self._path, arr) / name).st_size
+        except FileNotFoundError:
+            return 0  # zarr writes no file for a chunk that is all fill value
+        if size >= 1 << 32:
+            raise DatasetError(self._path, f"chunk {name} of {arr.path} is 4 GiB or more")
+        return size
+
+    def _check_blosc_headers(self, key: str, arr: zarr.Array) -> None:
+        """Without a record, a truncated chunk may still decode (Blosc copies an
+        incompressible block as is). Its header gives the compressed size: compare it
+        with the file's (zarr-2 Blosc arrays without filters only)."""
+        md = arr.metadata
+        comp = getattr(md, "compressor", None)
+        if getattr(md, "zarr_format", None) != 2 or getattr(comp, "codec_id", None) != "blosc":
+            return
+        if md.filters:
+            return
+        n = self.n_steps
+        grid = _grid_shape(arr)
+        counts = [-(-s // g) for s, g in zip((n, *arr.shape[1:]), grid, strict=True)]
+        folder = _array_dir(self._path, arr)
+        for coords in itertools.product(*(range(k) for k in counts)):
+            name = md.encode_chunk_key(coords)
+            try:
+                with open(folder / name, "rb") as f:
+                    head = f.read(16)
+                    size = os.fstat(f.fileno()).st_size
+            except FileNotFoundError:
+                continue  # all fill value (zarr wrote no file); open checks presence
+            except OSError as e:
+                what = f"cannot be read: {e.strerror or e}"
+            else:
+                cbytes = int.from_bytes(head[12:16], "little") if len(head) == 16 else None
+                if cbytes == size:
+                    continue
+                what = (
+                    f"has {size} bytes, too few for a Blosc chunk"
+                    if cbytes is None
+                    else f"has {size} bytes where its Blosc header says {cbytes}"
+                )
+            r0 = coords[0] * grid[0]
+            raise DatasetError(
+                self._path,
+                "damaged store: " + self._chunk_problem(key, name, r0, min(r0 + grid[0], n), what),
+            )
+
+    def verify(self) -> dict[str, int]:
+        """Read and decode every chunk of the committed rows of every array (and of
+        ``meta/episode_ends``), comparing each with its recorded CRC-32 where the store has a
+        chunk record. Raises DatasetError (one line) at the first problem; returns
+        ``{"chunks": N, "arrays": K}``. Reads the whole store: seconds per GiB."""
+        self._check_chunks()  # the files may have changed since open
+        record = self._chunk_record or {}
+        n_chunks = n_arrays = 0
+        for key in self.keys():
+            arr = self._arrays[key]
+            entry = record.get(key)
+            dtype = np.dtype(arr.dtype)
+            grid = _grid_shape(arr)
+            per_row = math.prod(-(-int(s) // g) for s, g in zip(arr.shape[1:], grid[1:]))
+            tail = (0,) * (len(arr.shape) - 1)
+            if entry is None:
+                self._check_blosc_headers(key, arr)
+            for c, block in self._row_chunks(key):
+                if entry is not None:
+                    got = zlib.crc32(np.ascontiguousarray(block, dtype=dtype))
+                    want = int(entry["crc32"][c])
+                    if got != want:
+                        name = arr.metadata.encode_chunk_key((c, *tail))
+                        r0 = c * grid[0]
+                        raise DatasetError(
+                            self._path,
+                            "damaged store: "
+                            + self._chunk_problem(
+                                key,
+                                name,
+                                r0,
+                                r0 + block.shape[0],
+                                f"does not match its recorded checksum "
+                                f"(crc32 {got:08x}, recorded {want:08x})",
+                            ),
+                        )
+                n_chunks += per_row
+            n_arrays += 1
+        ends = self._ends_array
+        if ends is not None and len(self):
+            try:
+                got_ends = np.asarray(ends[: len(self)], dtype=np.int64)
+            except Exception as e:
+                raise DatasetError(
+                    self._path, f"damaged store: cannot read meta/episode_ends: {_short(e)}"
+                ) from e
+            if not np.array_equal(got_ends, self._ends):
+                raise DatasetError(
+                    self._path, "meta/episode_ends changed since the store was opened"
+                )
+            n_chunks += -(-len(self) // int(_grid_shape(ends)[0]))
+            n_arrays += 1
+        return {"chunks": n_chunks, "arrays": n_arrays}
 
     # ------------------------------------------------------------------ writing
 
@@ -682,6 +1115,7 @@ class EpisodeStore:
                 dropped += self._arrays[key].shape[0]
                 del self._data_group[key]
             self._arrays = {}
+            self._chunk_record = {}
             return dropped
         for arr in self._arrays.values():
             if arr.shape[0] != n_steps:
@@ -794,12 +1228,50 @@ class EpisodeStore:
             self._create_arrays(arrays)
         else:
             self._check_against_arrays(arrays)
+        if self._chunk_record is None or set(self._chunk_record) != set(self._arrays):
+            # a store written before chunk records: record what it holds (read once)
+            old = self._chunk_record or {}
+            self._chunk_record = {
+                k: old[k] if k in old else self._build_chunk_entry(k) for k in self._arrays
+            }
         n_steps = self.n_steps
         new_steps = n_steps + next(iter(arrays.values())).shape[0]
         self._write_rows(arrays, n_steps, new_steps)
+        chunks = self._next_chunk_record(arrays, n_steps, new_steps)
         self._write_index(new_steps)
-        self._write_commit_record(new_steps, meta_json)
+        self._write_commit_record(new_steps, meta_json, chunks)
         return self._n_episodes - 1
+
+    def _next_chunk_record(
+        self, arrays: dict[str, np.ndarray], start: int, stop: int
+    ) -> dict[str, dict[str, Any]]:
+        """The chunk record once rows start:stop (just written) are committed.
+
+        Only the chunks holding the new rows change. A chunk's CRC-32 covers its decoded
+        committed rows, so the one shared with earlier rows continues their CRC.
+        """
+        assert self._chunk_record is not None
+        record = dict(self._chunk_record)
+        for key in sorted(arrays):
+            arr = self._arrays[key]
+            rows = int(arr.chunks[0])
+            old = record.get(key) or {
+                "rows": rows,
+                "sizes": np.zeros(0, np.int64),
+                "crc32": np.zeros(0, np.int64),
+            }
+            c0, c1 = start // rows, (stop - 1) // rows
+            sizes = np.zeros(c1 + 1, np.int64)
+            crcs = np.zeros(c1 + 1, np.int64)
+            sizes[:c0], crcs[:c0] = old["sizes"][:c0], old["crc32"][:c0]
+            data = np.ascontiguousarray(arrays[key], dtype=np.dtype(arr.dtype))
+            for c in range(c0, c1 + 1):
+                lo, hi = max(c * rows, start), min((c + 1) * rows, stop)
+                prev = int(old["crc32"][c]) if c == c0 and start % rows else 0
+                crcs[c] = zlib.crc32(data[lo - start : hi - start], prev)
+                sizes[c] = self._chunk_file_size(arr, c)
+            record[key] = {"rows": rows, "sizes": sizes, "crc32": crcs}
+        return record
 
     # The three steps of add_episode, separate so that tests can interrupt between them.
     def _write_rows(self, arrays: dict[str, np.ndarray], start: int, stop: int) -> None:
@@ -848,14 +1320,33 @@ class EpisodeStore:
             tmp.unlink(missing_ok=True)
         arr.resize((k + 1,))
 
-    def _write_commit_record(self, new_steps: int, meta_json: dict[str, Any]) -> None:
+    def _write_commit_record(
+        self,
+        new_steps: int,
+        meta_json: dict[str, Any],
+        chunks: dict[str, dict[str, Any]] | None = None,
+    ) -> None:
         attrs = copy.deepcopy(self._attrs)
         attrs[_COMMIT_ATTR] = {"episodes": self._n_episodes + 1, "steps": new_steps}
+        if chunks is not None:
+            attrs[_CHUNKS_ATTR] = {
+                "version": _CHUNKS_VERSION,
+                "arrays": {
+                    k: {
+                        "rows": e["rows"],
+                        "sizes": _u4_to_b64(e["sizes"]),
+                        "crc32": _u4_to_b64(e["crc32"]),
+                    }
+                    for k, e in sorted(chunks.items())
+                },
+            }
         attrs[_EPISODES_META_ATTR] = [*attrs.get(_EPISODES_META_ATTR, []), meta_json]
         attrs[_SEEDS_ATTR] = [*attrs.get(_SEEDS_ATTR, []), meta_json.get("seed")]
         attrs[_SUCCESS_ATTR] = [*attrs.get(_SUCCESS_ATTR, []), meta_json.get("success")]
         self._root.attrs.put(copy.deepcopy(attrs))  # one atomic file replace: the commit
         self._attrs = attrs
+        if chunks is not None:
+            self._chunk_record = chunks
         self._ends = np.append(self._ends, np.int64(new_steps))
         self._n_episodes += 1
 
@@ -970,4 +1461,6 @@ class EpisodeStore:
             "n_success_recorded": len(recorded),
             "seeds": list(seeds) if isinstance(seeds, list) else None,
             "attrs": sorted(k for k in self._attrs if k not in _MANAGED_ATTRS),
+            "chunk_record": self._chunk_record is not None
+            and set(self._chunk_record) >= set(self._arrays),
         }

@@ -2,7 +2,9 @@
 
 Scores a trained imagination model against the real tactile signal of the
 validation episodes it never trained on (the split is stored with the model),
-next to trivial baselines, and draws:
+next to baselines (trivial ones, the training mean, and the nearest neighbour:
+the real tactile of the training frame whose camera image and proprioception are
+nearest), over all frames and over the contact frames only, and draws:
 
 * ``samples.png``: real vs imagined across the contact phases of held-out
   episodes (TacRGB images; TacFF as heat map plus shear arrows);
@@ -19,7 +21,7 @@ import cv2
 import numpy as np
 import torch
 
-from tacimag.data.frames import load_frames, split_episodes
+from tacimag.data.frames import load_frames, split_episodes, state_vector
 from tacimag.data.store import DatasetError, EpisodeStore
 from tacimag.evaluation.video import force_field_image
 from tacimag.imagination import metrics
@@ -132,6 +134,38 @@ def denoising_figure(model: TactileImagination, obs: dict, real: np.ndarray, see
     return np.concatenate([np.pad(t, ((2, 2), (2, 2), (0, 0))) for t in tiles], axis=1)
 
 
+def nearest_neighbour_baseline(store: EpisodeStore, camera_key: str, state_keys, train: dict,
+                               frames: dict, target_key: str,
+                               max_train: int = metrics.DEFAULT_NN_MAX_TRAIN,
+                               image_size: int = metrics.DEFAULT_NN_IMAGE_SIZE
+                               ) -> tuple[np.ndarray, dict]:
+    """The nearest-neighbour baseline's prediction of the evaluated ``frames``.
+
+    ``train`` is :func:`load_frames` of the training episodes with ``target_key``
+    (and its ``episode`` / ``t`` columns). At most ``max_train`` of its frames,
+    evenly spaced, are used; only their camera images (downsampled to
+    ``image_size`` grey at once) and proprioception are read, episode by episode.
+    See :func:`tacimag.imagination.metrics.nearest_neighbour_index` for the distance.
+    """
+    state_keys = tuple(state_keys)
+    n = len(train[target_key])
+    keep = np.unique(np.linspace(0, n - 1, min(n, int(max_train))).round().astype(np.int64))
+    episodes, steps = train["episode"][keep], train["t"][keep]
+    starts = np.concatenate([[0], np.flatnonzero(np.diff(episodes)) + 1, [len(keep)]])
+    greys, states = [], []
+    for a, b in zip(starts[:-1], starts[1:]):
+        ep = store.episode(int(episodes[a]), keys=[camera_key, *state_keys])
+        rows = steps[a:b]
+        greys.append(metrics.downsample_grey(np.asarray(ep[camera_key])[rows], image_size))
+        states.append(state_vector({k: np.asarray(ep[k])[rows] for k in state_keys}, state_keys))
+    prediction, info = metrics.nearest_neighbour_predictions(
+        np.concatenate(greys), np.concatenate(states), train[target_key][keep],
+        frames[camera_key], state_vector(frames, state_keys), image_size=image_size,
+        max_train=None)
+    info["n_train_episodes"] = len(np.unique(train["episode"]))
+    return prediction, info
+
+
 def evaluate_imagination(model_dir: str, data: str, split: str = "val", out: str | None = None,
                          max_frames: int | None = None, seed: int = 0) -> dict:
     """Score a model on a split of ``data``; writes metrics.json, metrics.md and the figures."""
@@ -153,13 +187,17 @@ def evaluate_imagination(model_dir: str, data: str, split: str = "val", out: str
     real = frames[spec.target_key]
     imagined = imagine_frames(model, frames, seed)
     train_ids = meta.get("data", {}).get("train_episodes") or list(range(len(store)))
-    train_target = load_frames(store, [spec.target_key], train_ids[:200])[spec.target_key]
+    train = load_frames(store, [spec.target_key], train_ids[:200])
+    train_target = train[spec.target_key]
     background = sensor_background(store, train_target) if spec.modality == "tacrgb" else None
     train_mean = train_target.astype(np.float32).mean(axis=0)
     if spec.modality == "tacrgb":
         train_mean = np.round(train_mean).astype(np.uint8)
+    nn_prediction, nn_info = nearest_neighbour_baseline(store, spec.camera_key, spec.state_keys,
+                                                        train, frames, spec.target_key)
     report = metrics.fidelity_report(spec.modality, real, imagined, background=background,
-                                     train_mean=train_mean)
+                                     train_mean=train_mean, nn_prediction=nn_prediction,
+                                     nn_info=nn_info)
     report.update({"model": report["model"], "split": split, "episodes": episodes,
                    "data": str(Path(data).resolve()), "model_dir": str(Path(model_dir).resolve()),
                    "model_step": meta.get("step"), "num_inference_steps":

@@ -11,10 +11,14 @@ Two representations are scored:
   machine, :func:`lpips` (AlexNet).
 
 :func:`baseline_predictions` gives the trivial floors ("zero force" or
-"background image", and "training mean"); :func:`fidelity_report` scores a model
-and both floors into one JSON-ready dict and :func:`format_markdown_table` prints
-it. Everything is NumPy / OpenCV except LPIPS, which imports torch lazily and
-never downloads anything.
+"background image", and "training mean"); :func:`nearest_neighbour_predictions`
+a fair non-learned predictor from the model's own inputs (the real tactile of the
+training frame whose conditioning is nearest). :func:`fidelity_report` scores a
+model and the baselines into one JSON-ready dict, over all frames and again over
+the contact frames only (:func:`contact_frames`: frames whose REAL signal shows
+contact), with a per-metric verdict (:func:`beats_baselines`), and
+:func:`format_markdown_table` prints it. Everything is NumPy / OpenCV except
+LPIPS, which imports torch lazily and never downloads anything.
 
 Images: uint8 arrays are divided by 255; floating-point arrays are taken to be in
 [0, 1] already. A single ``H x W x 3`` image counts as a batch of one.
@@ -35,6 +39,8 @@ __all__ = [
     "DEFAULT_PIXEL_THRESHOLD",
     "DEFAULT_MASK_DILATE_PX",
     "DEFAULT_RELATIVE_FORCE_THRESHOLD",
+    "DEFAULT_NN_IMAGE_SIZE",
+    "DEFAULT_NN_MAX_TRAIN",
     "PSNR_CAP_DB",
     "force_direction_cosine",
     "force_field_errors",
@@ -49,6 +55,11 @@ __all__ = [
     "lpips_available",
     "lpips",
     "baseline_predictions",
+    "contact_frames",
+    "downsample_grey",
+    "nearest_neighbour_predictions",
+    "METRIC_DIRECTIONS",
+    "beats_baselines",
     "fidelity_report",
     "format_markdown_table",
 ]
@@ -60,6 +71,8 @@ DEFAULT_CONTACT_NORMAL_N = 0.05  # total normal force (N) above which a frame is
 DEFAULT_PIXEL_THRESHOLD = 5.0  # 0..255; real-vs-background difference for contact pixels
 DEFAULT_MASK_DILATE_PX = 3  # radius (px) of the elliptical dilation of the contact mask
 PSNR_CAP_DB = 100.0  # PSNR of identical images (and the cap for all images)
+DEFAULT_NN_IMAGE_SIZE = 16  # nearest-neighbour baseline: camera image as size x size grey
+DEFAULT_NN_MAX_TRAIN = 3000  # nearest-neighbour baseline: at most this many training frames
 
 SSIM_SIGMA = 1.5
 SSIM_WIN = 11  # 2 * int(3.5 * sigma + 0.5) + 1, the window scikit-image uses for sigma 1.5
@@ -331,16 +344,39 @@ def contact_region_ssim(real, imagined, background, threshold: float = DEFAULT_P
     """
     real, imagined = _image_pair(real, imagined)
     mask = contact_mask(real, background, threshold, dilate_px)
-    used = np.flatnonzero(mask.any(axis=(1, 2)))
-    if len(used) == 0:
+    vals = _ssim_values(real, imagined, mask, whole=False)["contact_ssim"]
+    vals = vals[np.isfinite(vals)]
+    if len(vals) == 0:
         return (float("nan"), 0) if return_count else float("nan")
-    vals = []
-    for s in range(0, len(used), _SSIM_CHUNK):
-        idx = used[s:s + _SSIM_CHUNK]
-        m = ssim_map(real[idx], imagined[idx])
-        vals.extend(float(m[k][mask[i]].mean(dtype=np.float64)) for k, i in enumerate(idx))
     value = float(np.mean(vals))
-    return (value, len(used)) if return_count else value
+    return (value, len(vals)) if return_count else value
+
+
+def _ssim_values(real: np.ndarray, imagined: np.ndarray, mask: np.ndarray | None,
+                 whole: bool = True) -> dict[str, np.ndarray]:
+    """Per-frame SSIM values from one SSIM map per frame: ``"ssim"`` (the border-cropped
+    mean of :func:`ssim_per_image`, when ``whole``) and ``"contact_ssim"`` (the mean
+    over ``mask[t]``, NaN where the mask is empty; when ``mask`` is given)."""
+    n = len(real)
+    out = {}
+    if whole:
+        out["ssim"] = np.empty(n)
+        frames = np.arange(n)
+    if mask is not None:
+        out["contact_ssim"] = np.full(n, np.nan)
+        if not whole:
+            frames = np.flatnonzero(mask.any(axis=(1, 2)))
+    p = _SSIM_PAD
+    for s in range(0, len(frames), _SSIM_CHUNK):
+        idx = frames[s:s + _SSIM_CHUNK]
+        m = ssim_map(real[idx], imagined[idx])
+        if whole:
+            out["ssim"][idx] = m[:, p:-p, p:-p].mean(axis=(1, 2), dtype=np.float64)
+        if mask is not None:
+            for k, i in enumerate(idx):
+                if mask[i].any():
+                    out["contact_ssim"][i] = float(m[k][mask[i]].mean(dtype=np.float64))
+    return out
 
 
 def psnr_per_image(a, b) -> np.ndarray:
@@ -645,7 +681,212 @@ def _json_value(v):
     return v
 
 
+# --- contact frames -----------------------------------------------------------------
+def contact_frames(modality: str, real, background=None, *,
+                   contact_threshold_n: float = DEFAULT_CONTACT_NORMAL_N,
+                   pixel_threshold: float = DEFAULT_PIXEL_THRESHOLD) -> np.ndarray:
+    """Which frames are *contact frames*, judged on the REAL signal: ``(N,)`` bool.
+
+    * TacFF: the frame's total normal force (the normal channel summed over its
+      cells) is strictly greater than ``contact_threshold_n`` newtons (default
+      0.05 N): the contact state of :func:`force_field_errors`.
+    * TacRGB: the frame's :func:`contact_mask` is not empty, i.e. at least one pixel
+      departs from the no-contact ``background`` by more than ``pixel_threshold``
+      (0..255 scale, default 5) in some channel: exactly the frames that
+      :func:`contact_region_ssim` scores.
+    """
+    mod = _modality(modality)
+    if mod == "tacff":
+        r, _ = _force_pair(real, real)
+        return r[..., 0].sum(axis=1) > float(contact_threshold_n)
+    if background is None:
+        raise ValueError("TacRGB contact frames need the no-contact background frame")
+    return contact_mask(real, background, pixel_threshold, dilate_px=0).any(axis=(1, 2))
+
+
+# --- nearest-neighbour baseline ------------------------------------------------------
+def downsample_grey(images, size: int = DEFAULT_NN_IMAGE_SIZE) -> np.ndarray:
+    """Camera images as ``(N, size, size)`` float32 grey in [0, 1].
+
+    ``(N, H, W, 3)`` RGB images become grey with OpenCV's ``RGB2GRAY`` weights
+    (0.299 R + 0.587 G + 0.114 B); ``(N, H, W)`` and ``(N, H, W, 1)`` are grey
+    already. Each is resized to ``size x size`` with ``cv2.INTER_AREA`` (the mean
+    over each output pixel's area). uint8 is divided by 255, floats are taken to be
+    in [0, 1]. Applying it to its own output changes nothing.
+    """
+    x = np.asarray(images)
+    if x.ndim == 4 and x.shape[-1] == 1:
+        x = x[..., 0]
+    if x.ndim not in (3, 4) or (x.ndim == 4 and x.shape[-1] != 3):
+        raise ValueError(f"images must be (N, H, W, 3) RGB or (N, H, W) grey, got {x.shape}")
+    if x.dtype != np.uint8 and not np.issubdtype(x.dtype, np.floating):
+        raise TypeError(f"images must be uint8 (0..255) or float (0..1), got {x.dtype}")
+    size = int(size)
+    if size < 1:
+        raise ValueError(f"size must be >= 1, got {size}")
+    out = np.empty((len(x), size, size), dtype=np.float32)
+    for t in range(len(x)):
+        g = np.ascontiguousarray(_unit(x[t]))
+        if g.ndim == 3:
+            g = cv2.cvtColor(g, cv2.COLOR_RGB2GRAY)
+        out[t] = g if g.shape == (size, size) else cv2.resize(
+            g, (size, size), interpolation=cv2.INTER_AREA)
+    return out
+
+
+def _rows(x, n: int, what: str) -> np.ndarray:
+    x = np.asarray(x, dtype=np.float64)
+    if len(x) != n:
+        raise ValueError(f"{what} has {len(x)} rows, expected {n}")
+    return x.reshape(n, -1)
+
+
+def nearest_neighbour_index(train_images, train_state, images, state, *,
+                            image_size: int = DEFAULT_NN_IMAGE_SIZE,
+                            max_train: int | None = DEFAULT_NN_MAX_TRAIN,
+                            chunk: int = 1024) -> tuple[np.ndarray, dict]:
+    """For every query frame, the index of the training frame with the nearest conditioning.
+
+    A frame's conditioning has two parts, the model's own inputs: (a) the camera
+    image as :func:`downsample_grey` (``image_size x image_size`` grey, flattened)
+    and (b) the proprioception state vector. Every feature of a part is
+    standardised with its mean and standard deviation over the training frames
+    used (a feature constant over them is only centred: it cannot change which
+    frame is nearest), and each part is then divided by the square root of its
+    number of features, so the image and the state weigh the same in the distance
+    whatever their sizes and units. The nearest training frame is the one at the
+    smallest Euclidean distance (the first one on ties). With more than
+    ``max_train`` training frames, ``max_train`` of them evenly spaced over the
+    given order are used (None: all of them).
+
+    Args:
+        train_images: ``(M, H, W, 3)`` camera images (uint8 or float in [0, 1]) or
+            grey ``(M, h, w)`` ones, e.g. already :func:`downsample_grey`-ed.
+        train_state: ``(M, D)`` proprioception (``D`` may be 0; None: no state).
+        images, state: the query frames, the same way.
+
+    Returns:
+        ``(index, info)``: ``(N,)`` int64 indices into the given training frames and
+        ``{"n_train_frames": used, "n_train_frames_given": M, "image_size",
+        "state_dim", "median_distance"}``.
+    """
+    g_train = downsample_grey(train_images, image_size).reshape(len(train_images), -1)
+    g_query = downsample_grey(images, image_size).reshape(len(images), -1)
+    m, n = len(g_train), len(g_query)
+    if m == 0:
+        raise ValueError("the nearest-neighbour baseline needs at least one training frame")
+    s_train = np.zeros((m, 0)) if train_state is None else _rows(train_state, m, "train_state")
+    s_query = np.zeros((n, 0)) if state is None else _rows(state, n, "state")
+    if s_train.shape[1] != s_query.shape[1]:
+        raise ValueError(f"state vectors differ in length: training {s_train.shape[1]}, "
+                         f"query {s_query.shape[1]}")
+    used = np.arange(m)
+    if max_train is not None and m > int(max_train):
+        if int(max_train) < 1:
+            raise ValueError(f"max_train must be >= 1, got {max_train}")
+        used = np.unique(np.linspace(0, m - 1, int(max_train)).round().astype(np.int64))
+    parts_t, parts_q = [], []
+    for t, q in ((g_train[used].astype(np.float64), g_query.astype(np.float64)),
+                 (s_train[used], s_query)):
+        if t.shape[1] == 0:
+            continue
+        mu, sd = t.mean(axis=0), t.std(axis=0)
+        sd = np.where(sd > 1e-9 * (1.0 + np.abs(mu)), sd, 1.0)
+        w = 1.0 / math.sqrt(t.shape[1])
+        parts_t.append((t - mu) / sd * w)
+        parts_q.append((q - mu) / sd * w)
+    ft, fq = np.concatenate(parts_t, axis=1), np.concatenate(parts_q, axis=1)
+    ft_sq = np.einsum("ij,ij->i", ft, ft)
+    index = np.empty(n, dtype=np.int64)
+    best = np.empty(n)
+    for s in range(0, n, max(1, int(chunk))):
+        q = fq[s:s + chunk]
+        d2 = np.einsum("ij,ij->i", q, q)[:, None] - 2.0 * (q @ ft.T) + ft_sq[None]
+        j = d2.argmin(axis=1)
+        index[s:s + chunk] = used[j]
+        best[s:s + chunk] = d2[np.arange(len(q)), j]
+    info = {"n_train_frames": len(used), "n_train_frames_given": m, "image_size": int(image_size),
+            "state_dim": int(s_train.shape[1]),
+            "median_distance": float(np.median(np.sqrt(np.maximum(best, 0.0)))) if n else None}
+    return index, info
+
+
+def nearest_neighbour_predictions(train_images, train_state, train_tactile, images, state, *,
+                                  image_size: int = DEFAULT_NN_IMAGE_SIZE,
+                                  max_train: int | None = DEFAULT_NN_MAX_TRAIN,
+                                  chunk: int = 1024) -> tuple[np.ndarray, dict]:
+    """Nearest-neighbour baseline: each query frame gets the REAL tactile of the training
+    frame whose conditioning (camera + proprioception) is nearest, as
+    :func:`nearest_neighbour_index` defines it. A fair non-learned predictor from
+    the model's own inputs.
+
+    Returns:
+        ``(predictions, info)``: ``(N, ...)`` copies of training frames of
+        ``train_tactile`` (its dtype) and the info of :func:`nearest_neighbour_index`.
+    """
+    train_tactile = np.asarray(train_tactile)
+    if len(train_tactile) != len(train_images):
+        raise ValueError(f"train_tactile has {len(train_tactile)} frames, train_images "
+                         f"{len(train_images)}")
+    index, info = nearest_neighbour_index(train_images, train_state, images, state,
+                                          image_size=image_size, max_train=max_train,
+                                          chunk=chunk)
+    return train_tactile[index], info
+
+
+# --- which is better ------------------------------------------------------------------
+# +1: higher is better, -1: lower is better (the metrics of a report row)
+METRIC_DIRECTIONS = {"force_cosine": 1, "mae_n": -1, "total_normal_mae_n": -1,
+                     "contact_accuracy": 1, "ssim": 1, "contact_ssim": 1, "psnr_db": 1,
+                     "lpips": -1}
+_METRIC_BEST = {"force_cosine": 1.0, "mae_n": 0.0, "total_normal_mae_n": 0.0,
+                "contact_accuracy": 1.0, "ssim": 1.0, "contact_ssim": 1.0,
+                "psnr_db": PSNR_CAP_DB, "lpips": 0.0}
+_BEST_TOL = 1e-6
+
+
+def _value(v) -> float | None:
+    if v is None or isinstance(v, bool):
+        return None
+    v = float(v)
+    return v if math.isfinite(v) else None
+
+
+def beats_baselines(model_row: dict, baseline_rows) -> dict[str, bool | None]:
+    """Per metric of ``model_row``: is the model better than EVERY one of ``baseline_rows``?
+
+    Better is strictly higher for force_cosine, contact_accuracy, ssim, contact_ssim
+    and psnr_db, strictly lower for mae_n, total_normal_mae_n and lpips
+    (:data:`METRIC_DIRECTIONS`); a tie at the metric's best attainable value (1 for
+    cosine, accuracy and SSIM, 0 for the errors and LPIPS, the 100 dB cap for
+    PSNR, within 1e-6) counts as better, since nothing can do better (e.g. contact
+    accuracy 1 on contact frames, which a constant in-contact prediction also
+    reaches). None where the model's or a baseline's value is missing (NaN / None:
+    LPIPS not computed, no contact frame...) or there is no baseline row.
+    """
+    rows = list(baseline_rows.values()) if isinstance(baseline_rows, dict) else list(baseline_rows)
+    out: dict[str, bool | None] = {}
+    for metric, sign in METRIC_DIRECTIONS.items():
+        if metric not in model_row:
+            continue
+        m = _value(model_row[metric])
+        others = [_value(r.get(metric)) for r in rows]
+        if m is None or not others or any(b is None for b in others):
+            out[metric] = None
+            continue
+        best = _METRIC_BEST[metric]
+        out[metric] = all(sign * (m - b) > 0 or (abs(m - best) <= _BEST_TOL
+                                                and abs(b - best) <= _BEST_TOL)
+                          for b in others)
+    return out
+
+
+# --- the report -----------------------------------------------------------------------
 def _tacff_row(real, pred, cos_threshold, contact_n) -> dict:
+    if len(real) == 0:
+        return {"force_cosine": float("nan"), "force_cosine_n_cells": 0,
+                "force_cosine_n_frames": 0, "mae_n": float("nan"),
+                "total_normal_mae_n": float("nan"), "contact_accuracy": float("nan")}
     cos = force_direction_cosine(real, pred, threshold=cos_threshold)
     err = force_field_errors(real, pred, contact_n)
     return {"force_cosine": cos["cosine"], "force_cosine_n_cells": cos["n_cells"],
@@ -654,20 +895,49 @@ def _tacff_row(real, pred, cos_threshold, contact_n) -> dict:
             "contact_accuracy": err["contact_accuracy"]}
 
 
-def _tacrgb_row(real, pred, background, pixel_threshold, dilate_px, use_lpips) -> dict:
-    c_ssim, c_n = contact_region_ssim(real, pred, background, pixel_threshold,
-                                      dilate_px=dilate_px, return_count=True)
-    return {"ssim": ssim(real, pred), "contact_ssim": c_ssim, "contact_ssim_n_frames": c_n,
-            "psnr_db": psnr(real, pred), "lpips": lpips(real, pred) if use_lpips else None}
+def _tacrgb_values(real, pred, mask, use_lpips) -> dict:
+    """Per-frame SSIM, contact SSIM (NaN without contact), PSNR and LPIPS (or None)."""
+    values = _ssim_values(real, pred, mask)
+    values["psnr_db"] = psnr_per_image(real, pred)
+    values["lpips"] = lpips_per_image(real, pred) if use_lpips else None
+    return values
+
+
+def _mean(x: np.ndarray) -> float:
+    return float(x.mean()) if len(x) else float("nan")
+
+
+def _tacrgb_row(values: dict, idx: np.ndarray | None = None) -> dict:
+    """A report row from :func:`_tacrgb_values`, over the frames ``idx`` (None: all)."""
+    def take(x):
+        return x if idx is None else x[idx]
+
+    cs = take(values["contact_ssim"])
+    cs = cs[np.isfinite(cs)]
+    return {"ssim": _mean(take(values["ssim"])), "contact_ssim": _mean(cs),
+            "contact_ssim_n_frames": len(cs), "psnr_db": _mean(take(values["psnr_db"])),
+            "lpips": None if values["lpips"] is None else _mean(take(values["lpips"]))}
+
+
+def _fit(prediction, real: np.ndarray, n: int, what: str) -> np.ndarray:
+    p = np.asarray(prediction)
+    if p.shape == real.shape:
+        return p
+    if p.shape == real.shape[1:]:
+        return _tile(p, n)
+    raise ValueError(f"{what} {p.shape} fits neither the frames {real.shape[1:]} "
+                     f"nor the set {real.shape}")
 
 
 def fidelity_report(modality: str, real, imagined, background=None, train_mean=None, *,
+                    nn_prediction=None, nn_info: dict | None = None,
                     force_threshold: float | None = None,
                     contact_threshold_n: float = DEFAULT_CONTACT_NORMAL_N,
                     pixel_threshold: float = DEFAULT_PIXEL_THRESHOLD,
                     dilate_px: int = DEFAULT_MASK_DILATE_PX,
                     compute_lpips: bool = True) -> dict:
-    """Score the model and the trivial baselines on one evaluated set.
+    """Score the model and the baselines on one evaluated set, over all frames and over
+    the contact frames only.
 
     Args:
         modality: ``"tacff"`` or ``"tacrgb"``.
@@ -676,16 +946,29 @@ def fidelity_report(modality: str, real, imagined, background=None, train_mean=N
             region and the background baseline), ignored for TacFF.
         train_mean: the training-mean frame (one frame, or an array shaped like
             ``real``); when None the ``"baseline_train_mean"`` row is left out.
+        nn_prediction: the nearest-neighbour baseline's prediction of every frame,
+            shaped like ``real`` (:func:`nearest_neighbour_predictions`); when None
+            the ``"baseline_nn"`` row is left out. ``nn_info`` (its info dict) is
+            kept under ``settings["nearest_neighbour"]``.
         force_threshold: absolute cell threshold (N) for the cosine, None for the
             relative rule (5 % of the max real cell magnitude); the threshold is
-            derived from ``real`` so it is the same for every row.
+            derived from ALL of ``real`` so it is the same for every row, the
+            contact-frame rows included.
         compute_lpips: set False to skip LPIPS even when its weights exist.
+
+    Contact frames are those of :func:`contact_frames` (decided on ``real``); every
+    row is computed again over them, with the same definitions (so on them
+    ``contact_accuracy`` is the fraction of contact frames predicted in contact).
 
     Returns:
         JSON-ready dict (NaN becomes None): ``{"modality", "n_frames", "settings",
         "model": {...}, "baseline_zero" (TacFF) or "baseline_background" (TacRGB):
-        {...}, "baseline_train_mean": {...}, "lpips": {"computed": bool, "reason":
-        str}}``.
+        {...}, "baseline_train_mean": {...}, "baseline_nn": {...}, "lpips":
+        {"computed": bool, "reason": str}, "contact": {"n_frames", "rule", "model":
+        {...}, "baselines": {name: {...}}, "compared_with": [names]},
+        "beats_baselines_on_contact": {metric: bool or None}}``; the last is
+        :func:`beats_baselines` of the contact-frame model row against the
+        training-mean and nearest-neighbour rows (those present).
     """
     mod = _modality(modality)
     real = np.asarray(real)
@@ -705,8 +988,12 @@ def fidelity_report(modality: str, real, imagined, background=None, train_mean=N
                              f"frames {real.shape[1:]}")
         preds["baseline_background"] = _tile(background, n)
     if train_mean is not None:
-        tm = np.asarray(train_mean)
-        preds["baseline_train_mean"] = tm if tm.shape == real.shape else _tile(tm, n)
+        preds["baseline_train_mean"] = _fit(train_mean, real, n, "train_mean")
+    if nn_prediction is not None:
+        nn = np.asarray(nn_prediction)
+        if nn.shape != real.shape:
+            raise ValueError(f"nn_prediction {nn.shape} does not match real {real.shape}")
+        preds["baseline_nn"] = nn
 
     report: dict = {"modality": mod, "n_frames": n}
     if mod == "tacff":
@@ -716,9 +1003,14 @@ def fidelity_report(modality: str, real, imagined, background=None, train_mean=N
                                   f"{DEFAULT_RELATIVE_FORCE_THRESHOLD:g} x max real cell "
                                   "magnitude" if force_threshold is None else "absolute"),
                               "contact_threshold_n": float(contact_threshold_n)}
+        idx = np.flatnonzero(contact_frames(mod, real, contact_threshold_n=contact_threshold_n))
+        contact_rows = {}
         for name, pred in preds.items():
             report[name] = _tacff_row(real, pred, cos_thr, contact_threshold_n)
+            contact_rows[name] = _tacff_row(real[idx], pred[idx], cos_thr, contact_threshold_n)
         report["lpips"] = {"computed": False, "reason": "not applicable to TacFF force fields"}
+        rule = (f"real total normal force > {float(contact_threshold_n):g} N "
+                "(normal channel summed over the cells)")
     else:
         ok, reason = lpips_available()
         use = ok and compute_lpips
@@ -726,15 +1018,38 @@ def fidelity_report(modality: str, real, imagined, background=None, train_mean=N
             reason = "skipped (compute_lpips=False)"
         report["settings"] = {"contact_pixel_threshold": float(pixel_threshold),
                               "contact_dilate_px": int(dilate_px), "psnr_cap_db": PSNR_CAP_DB}
+        mask = contact_mask(real, background, pixel_threshold, dilate_px)
+        # a dilated mask is empty exactly when the undilated one is: these are contact_frames()
+        idx = np.flatnonzero(mask.any(axis=(1, 2)))
+        contact_rows = {}
         for name, pred in preds.items():
-            report[name] = _tacrgb_row(real, pred, background, pixel_threshold, dilate_px, use)
+            values = _tacrgb_values(real, pred, mask, use)
+            report[name] = _tacrgb_row(values)
+            contact_rows[name] = _tacrgb_row(values, idx)
         report["lpips"] = {"computed": bool(use), "reason": reason}
+        rule = (f"some pixel of the real image departs from the background by > "
+                f"{float(pixel_threshold):g}/255 in a channel, as for contact SSIM")
+    if nn_info is not None:
+        report["settings"]["nearest_neighbour"] = dict(nn_info)
+    against = [k for k in ("baseline_train_mean", "baseline_nn") if k in preds]
+    report["contact"] = {"n_frames": len(idx), "rule": rule, "model": contact_rows["model"],
+                         "baselines": {k: v for k, v in contact_rows.items() if k != "model"},
+                         "compared_with": against}
+    report["beats_baselines_on_contact"] = beats_baselines(
+        contact_rows["model"], [contact_rows[k] for k in against])
     return _json_value(report)
 
 
+_ROW_ORDER = ("model", "baseline_zero", "baseline_background", "baseline_train_mean",
+              "baseline_nn")
 _ROW_LABELS = {"model": "model", "baseline_zero": "baseline: zero force",
                "baseline_background": "baseline: background image",
-               "baseline_train_mean": "baseline: training mean"}
+               "baseline_train_mean": "baseline: training mean",
+               "baseline_nn": "baseline: nearest neighbour"}
+CONTACT_ROW_SUFFIX = " (contact frames)"
+_METRIC_LABELS = {"force_cosine": "force cosine", "mae_n": "MAE", "total_normal_mae_n":
+                  "total normal MAE", "contact_accuracy": "contact accuracy", "ssim": "SSIM",
+                  "contact_ssim": "contact SSIM", "psnr_db": "PSNR", "lpips": "LPIPS"}
 
 
 def _fmt(v, digits: int) -> str:
@@ -743,44 +1058,78 @@ def _fmt(v, digits: int) -> str:
     return f"{v:.{digits}f}"
 
 
+def _yes_no(v) -> str:
+    return "n/a" if v is None else ("yes" if v else "no")
+
+
 def format_markdown_table(report: dict) -> str:
-    """Markdown table of a :func:`fidelity_report`: one row per model / baseline.
+    """Markdown table of a :func:`fidelity_report`: one row per model / baseline over
+    all frames, then the same rows over the contact frames only (labelled
+    "(contact frames)"), and notes saying what those rows and the nearest-neighbour
+    baseline are and whether the model beats the baselines on contact frames.
 
     TacRGB has an LPIPS column; when LPIPS was not computed every cell of it reads
     "not computed" with a footnote giving the reason (never a number).
     """
     mod = report["modality"]
-    rows = [k for k in ("model", "baseline_zero", "baseline_background", "baseline_train_mean")
-            if k in report]
-    footnotes = []
+    rows = [(_ROW_LABELS[k], report[k]) for k in _ROW_ORDER if k in report]
+    contact = report.get("contact") if isinstance(report.get("contact"), dict) else None
+    if contact is not None:
+        base = contact.get("baselines") or {}
+        rows += [(_ROW_LABELS[k] + CONTACT_ROW_SUFFIX, r)
+                 for k, r in [("model", contact["model"])]
+                 + [(k, base[k]) for k in _ROW_ORDER if k in base]]
+    notes = []
     if mod == "tacff":
         s = report["settings"]
         head = ["", "force cosine", "MAE (N)", "total normal MAE (N)", "contact accuracy"]
-        body = [[_ROW_LABELS[k], _fmt(report[k]["force_cosine"], 3), _fmt(report[k]["mae_n"], 4),
-                 _fmt(report[k]["total_normal_mae_n"], 4),
-                 _fmt(report[k]["contact_accuracy"], 3)] for k in rows]
-        r0 = report[rows[0]]
-        footnotes.append(
-            f"Force cosine over {r0['force_cosine_n_cells']} cells in "
-            f"{r0['force_cosine_n_frames']} contact frames (cell threshold "
-            f"{_fmt(s['force_cosine_threshold_n'], 4)} N); contact = total normal force > "
-            f"{s['contact_threshold_n']:g} N; {report['n_frames']} frames.")
+        body = [[label, _fmt(r["force_cosine"], 3), _fmt(r["mae_n"], 4),
+                 _fmt(r["total_normal_mae_n"], 4), _fmt(r["contact_accuracy"], 3)]
+                for label, r in rows]
+        r0 = report["model"]
+        notes.append(
+            f"Force cosine over the {r0['force_cosine_n_cells']} cells (in "
+            f"{r0['force_cosine_n_frames']} frames) whose real force exceeds "
+            f"{_fmt(s['force_cosine_threshold_n'], 4)} N; contact accuracy: predicted vs real "
+            f"contact state, contact = total normal force > {s['contact_threshold_n']:g} N; "
+            f"{report['n_frames']} frames.")
+        accuracy = "; there, contact accuracy is the fraction also predicted in contact"
     else:
         lp = report.get("lpips", {})
         lp_cell = "not computed[^lpips]"
         head = ["", "SSIM", "contact SSIM", "contact frames", "PSNR (dB)", "LPIPS"]
         body = []
-        for k in rows:
-            r = report[k]
+        for label, r in rows:
             lcell = _fmt(r.get("lpips"), 4) if lp.get("computed") else lp_cell
-            body.append([_ROW_LABELS[k], _fmt(r["ssim"], 4), _fmt(r["contact_ssim"], 4),
+            body.append([label, _fmt(r["ssim"], 4), _fmt(r["contact_ssim"], 4),
                          str(r["contact_ssim_n_frames"]), _fmt(r["psnr_db"], 2), lcell])
-        if not lp.get("computed"):
-            reason = str(lp.get("reason", "unknown")).replace("|", "\\|").replace("\n", " ")
-            footnotes.append(f"[^lpips]: LPIPS not computed: {reason}")
+        accuracy = ""
+    if contact is not None:
+        notes.append(f"Rows marked{CONTACT_ROW_SUFFIX}: the same metrics over the "
+                     f"{contact['n_frames']} of {report['n_frames']} frames whose real signal "
+                     f"shows contact: {contact.get('rule', 'see metrics.json')}{accuracy}.")
+    if "baseline_nn" in report:
+        nn = (report.get("settings") or {}).get("nearest_neighbour") or {}
+        size = nn.get("image_size", DEFAULT_NN_IMAGE_SIZE)
+        used = f" among {nn['n_train_frames']} training frames" if "n_train_frames" in nn else ""
+        notes.append("Nearest neighbour: the real tactile of the training frame whose "
+                     f"conditioning is nearest{used} (Euclidean; camera image as {size} x "
+                     f"{size} grey plus the proprioception, each part standardised on the "
+                     "training frames and weighted equally).")
+    beats = report.get("beats_baselines_on_contact")
+    if isinstance(beats, dict) and beats and contact is not None:
+        names = " and ".join(_ROW_LABELS[k].removeprefix("baseline: ")
+                             for k in contact.get("compared_with", []))
+        verdicts = ", ".join(f"{_METRIC_LABELS.get(k, k)} {_yes_no(v)}"
+                             for k, v in beats.items())
+        notes.append(f"Model better than the {names or 'baselines'} on contact frames: "
+                     f"{verdicts}.")
+    if mod != "tacff" and not report.get("lpips", {}).get("computed"):
+        reason = str(report.get("lpips", {}).get("reason", "unknown"))
+        notes.append("[^lpips]: LPIPS not computed: "
+                     + reason.replace("|", "\\|").replace("\n", " "))
     lines = ["| " + " | ".join(head) + " |", "|" + "|".join(["---"] * len(head)) + "|"]
     lines += ["| " + " | ".join(row) + " |" for row in body]
-    if footnotes:
-        lines.append("")
-        lines += footnotes
+    for note in notes:
+        lines += ["", note]
     return "\n".join(lines) + "\n"
