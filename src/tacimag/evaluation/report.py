@@ -741,9 +741,24 @@ def fidelity_summary_table(study: Study) -> Table:
 
 
 _FF_ROWS = (("model", "TacImag model (ours)"), ("baseline_zero", "baseline: zero force"),
-            ("baseline_train_mean", "baseline: training mean"))
+            ("baseline_train_mean", "baseline: training mean"),
+            ("baseline_nn", "baseline: nearest neighbour"))
 _RGB_ROWS = (("model", "TacImag model (ours)"), ("baseline_background", "baseline: background"),
-             ("baseline_train_mean", "baseline: training mean"))
+             ("baseline_train_mean", "baseline: training mean"),
+             ("baseline_nn", "baseline: nearest neighbour"))
+
+
+def _fidelity_rows(m: dict, names) -> list[tuple[str, str, dict]]:
+    """(key, label, metrics) over all frames, then over contact frames only."""
+    out = [(key, label, m[key]) for key, label in names if isinstance(m.get(key), dict)]
+    contact = m.get("contact")
+    if isinstance(contact, dict):
+        n = contact.get("n_frames", "?")
+        found = {"model": contact.get("model"), **(contact.get("baselines") or {})}
+        for key, label in names:
+            if isinstance(found.get(key), dict):
+                out.append((key, f"{label}, contact frames ({n})", found[key]))
+    return out
 
 
 def _eval_note(t: str, mod: str, m: dict) -> str:
@@ -772,10 +787,7 @@ def fidelity_detail_table(study: Study, mod: str) -> Table:
             kinds.append("")
         else:
             notes.append(_eval_note(t, mod, m))
-            for key, label in names:
-                r = m.get(key)
-                if not isinstance(r, dict):
-                    continue
+            for key, label, r in _fidelity_rows(m, names):
                 if mod == "tacff":
                     cells = [TCell(_num(r.get("force_cosine"))), TCell(_num(r.get("mae_n"), 4)),
                              TCell(_num(r.get("total_normal_mae_n"), 4)),
@@ -798,12 +810,17 @@ def fidelity_detail_table(study: Study, mod: str) -> Table:
             rows.append([TCell(f"{t} / {PAPER}", kind="label"), *cells])
             kinds.append("paper")
     if mod == "tacff":
-        notes.append("Baselines: an all-zero force field and the training-set mean field. "
+        notes.append("Baselines: an all-zero force field, the training-set mean field, and "
+                     "the nearest neighbour (the real field of the training frame whose camera "
+                     "image and proprioception are nearest). Contact frames: those whose real "
+                     "total normal force exceeds 0.05 N. "
                      "MAE over cells and the channels [normal, shear x, shear y]; contact "
                      "accuracy: imagined vs real contact state (total normal force > 0.05 N).")
     else:
-        notes.append("Baselines: the no-contact background image and the training-set mean "
-                     "image. Contact SSIM: SSIM over the real frame's contact region (and the "
+        notes.append("Baselines: the no-contact background image, the training-set mean "
+                     "image and the nearest neighbour (the real image of the training frame "
+                     "whose camera image and proprioception are nearest). Contact SSIM: SSIM "
+                     "over the real frame's contact region (and the "
                      "number of frames that have one).")
     notes += marks.notes("LPIPS not computed")
     return Table(f"{MODALITY_LABELS[mod]} imagination fidelity against the baselines "
