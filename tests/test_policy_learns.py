@@ -1,8 +1,11 @@
 """Stage 2 learns: a policy trained on a handful of demonstrations replays them
 and predicts held-out demonstrations far better than the mean action.
 
-The one test here trains a real policy (1,500 steps at batch 32, ~3-4 min on 2
-cores), so it is marked slow; ``make test`` runs it (CI's budget holds it).
+The one test here trains a real policy (2,500 steps at batch 32, ~6 min on 2
+idle cores), so it is marked slow; ``make test`` runs it (CI's budget holds it).
+Measured once (2026-12-16, scratch run of the same settings): 8/8 training
+initial states replayed, held-out open-loop ratio 0.24. With a 1,500-step
+schedule it replayed 4/8: the bar is not met with less.
 """
 
 import multiprocessing as mp
@@ -40,8 +43,8 @@ def _replay(args):
 def test_a_policy_replays_its_demonstrations_and_predicts_held_out_ones(tmp_path):
     data = str(tmp_path / "sorting.zarr")
     store = collect("sorting", 10, data, seed=FIRST_SEED)
-    config = PolicyConfig.quick("vision", steps=1500, batch_size=32, val_fraction=0.2,
-                                checkpoint_every=1500, val_every=500)
+    config = PolicyConfig.quick("vision", steps=2500, batch_size=32, val_fraction=0.2,
+                                checkpoint_every=2500, val_every=500)
     run = str(train_policy(data, str(tmp_path / "vision"), config, progress=False))
     split = read_policy_config(run)["data"]
     train_ids, val_ids = split["train_episodes"], split["val_episodes"]
