@@ -100,11 +100,9 @@ def build_plan(out: str, tasks: list[str], tactile: list[str], seeds: list[int],
             "collect", "--task", task, "--episodes", str(s.episodes), "--out", data,
             "--seed", "0", "--workers", str(s.workers), "--append", "--preset", model_preset],
             output=data))
+        # a stage-1 model (and its fidelity) for each representation a configuration imagines
         modalities = sorted({TACTILE_CONFIGS[t][0] for t in tactile
                              if TACTILE_CONFIGS[t][1] == "imagined"})
-        # fidelity is reported for every representation the study uses
-        modalities = sorted(set(modalities) | {TACTILE_CONFIGS[t][0] for t in tactile
-                                               if TACTILE_CONFIGS[t][0]})
         for modality in modalities:
             model = str(root / task / f"imag-{modality}")
             units.append(Unit(f"imagination:{task}:{modality}", "imagination", [
