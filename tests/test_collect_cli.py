@@ -22,10 +22,11 @@ def run_cli(capsys, *argv):
 
 
 def one_error_line(err):
-    lines = [line for line in err.splitlines() if line.strip() and "collect" not in line]
-    assert len(lines) == 1, err
-    assert lines[0].startswith("tacimag: error: ")
-    return lines[0]
+    """The whole of stderr must be the one error line: no progress bar, no blank
+    line, no traceback."""
+    assert err.startswith("tacimag: error: ") and err.endswith("\n"), repr(err)
+    assert err.count("\n") == 1, repr(err)
+    return err[:-1]
 
 
 def test_collect_is_deterministic_also_with_workers(tmp_path):
@@ -100,14 +101,29 @@ def test_corrupt_and_foreign_stores_are_refused(tmp_path, capsys):
     (junk / ".zgroup").write_text("{not json")
     code, _, err = run_cli(capsys, "info", str(junk))
     assert code == 2 and "junk.zarr" in one_error_line(err)
+
+
+def overwrite_a_foreign_folder(tmp_path, capsys):
     plain = tmp_path / "notes"
     plain.mkdir()
     (plain / "keep.txt").write_text("mine")
     code, _, err = run_cli(capsys, "collect", "--task", "pih", "--episodes", "1",
                            "--out", str(plain), "--overwrite")
+    return plain, code, err
+
+
+def test_foreign_folder_is_not_overwritten(tmp_path, capsys):
+    plain, code, err = overwrite_a_foreign_folder(tmp_path, capsys)
     assert code == 2
-    one_error_line(err)
+    assert err.splitlines()[-1] == (f"tacimag: error: {plain}: refusing to overwrite: "
+                                    "existing folder is not a tacimag store")
+    assert [p.name for p in plain.iterdir()] == ["keep.txt"]
     assert (plain / "keep.txt").read_text() == "mine"
+
+
+def test_foreign_folder_refusal_is_one_clean_line(tmp_path, capsys):
+    plain, code, err = overwrite_a_foreign_folder(tmp_path, capsys)
+    assert code == 2 and str(plain) in one_error_line(err)
 
 
 def test_existing_store_is_not_touched_without_a_flag(tmp_path, capsys):

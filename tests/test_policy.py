@@ -1,5 +1,7 @@
 """Stage 2: the five sensing configurations, tactile isolation, chunking, checkpoints."""
 
+from types import SimpleNamespace
+
 import numpy as np
 import pytest
 
@@ -54,13 +56,50 @@ def runs(world):
     return out
 
 
+class ExpertRunner:
+    """The task's scripted expert behind the runner API that ``rollout`` drives."""
+
+    def __init__(self, env):
+        self.env = env
+        self.policy = SimpleNamespace(tactile=SimpleNamespace(modality="tacff"),
+                                      config=SimpleNamespace(source="real"))
+        self.last_tactile = None
+        self.expert = None
+        self.calls = 0
+
+    def reset(self, seed):
+        self.expert = self.env.task.expert(self.env, np.random.default_rng(seed))
+
+    def act(self, obs):
+        self.calls += 1
+        return self.expert.act(obs)
+
+
+def test_rollout_of_the_scripted_expert_succeeds():
+    # rollout() on a runner that is known to succeed: the reset order (env then
+    # runner), the step loop and the success read-out must let it succeed
+    env = make("pih", render_cameras=False)
+    runner = ExpertRunner(env)
+    results = [rollout(runner, env, init_seed=seed) for seed in range(10)]
+    env.close()
+    assert [r["init_seed"] for r in results] == list(range(10))
+    successes = sum(r["success"] for r in results)
+    assert successes >= 9, [r["success"] for r in results]
+    assert runner.calls == sum(r["steps"] for r in results)  # one act per step
+    # success ends the episode: a successful rollout stops at the step it succeeds
+    assert all(1 <= r["steps"] <= env.max_episode_steps for r in results)
+    assert any(r["steps"] < env.max_episode_steps for r in results if r["success"])
+
+
 @pytest.mark.parametrize("tactile", list(TACTILE_CONFIGS))
 def test_every_configuration_trains_and_completes_a_rollout(runs, tactile):
     runner = PolicyRunner.load(runs[tactile])
     env = make("pih", render_cameras=True)
-    result = rollout(runner, env, init_seed=123)
+    result = rollout(runner, env, init_seed=123, record=True)
     assert 1 <= result["steps"] <= env.max_episode_steps
     assert isinstance(result["success"], bool)
+    assert len(result["frames"]) == result["steps"]  # one recorded frame per step
+    assert set(result["milestones"]) == set(env.task.milestones(env))
     env.close()
 
 

@@ -111,13 +111,59 @@ def test_press_centroid_is_at_the_contact_point(env, offset):
     assert abs(c_img / diff.shape[1] - expected_col) < 0.2
 
 
-def test_normal_total_matches_physics(env):
-    for press_m in (0.0005, 0.0015, 0.003):
-        obs = press(env, 0.001, 0.002, press_m=press_m)
-        measured = float(obs["tactile_ff"][..., 0].sum())
-        physics, _ = physics_pad_force(env)
-        assert physics > 0.1
-        assert abs(measured - physics) <= 0.05 * physics, (measured, physics)
+def mujoco_gel_force_in_sensor_frame(env):
+    """MuJoCo's own total contact force on the left gel, in the sensor frame.
+
+    Computed from ``mj_contactForce`` contact by contact, independently of the
+    env's ``pad_wrench``: the contact-frame force (normal along the frame's first
+    row, from geom1 to geom2; tangents along rows 2 and 3) is the force of geom1
+    on geom2, so on the gel it is that force, or its opposite when the gel is
+    geom1. Sensor frame: x_s = camera x, y_s = -camera y, z_s = -camera z (the
+    gel's outward normal), so a press into the gel is a force along -z_s.
+    """
+    sensor = env.sensors[0]
+    m, d = env.model, env.data
+    force_world = np.zeros(3)
+    buf = np.zeros(6)
+    for i in range(d.ncon):
+        geom1, geom2 = d.contact.geom[i]
+        if sensor.geom_id not in (geom1, geom2):
+            continue
+        mujoco.mj_contactForce(m, d, i, buf)
+        normal, tangent1, tangent2 = d.contact.frame[i].reshape(3, 3)
+        on_geom2 = buf[0] * normal + buf[1] * tangent1 + buf[2] * tangent2
+        force_world += on_geom2 if geom2 == sensor.geom_id else -on_geom2
+    cam = d.site_xmat[sensor.site_id].reshape(3, 3)  # columns: camera x, y, z in world
+    x_s, y_s, z_s = cam[:, 0], -cam[:, 1], -cam[:, 2]
+    return np.array([-force_world @ z_s, force_world @ x_s, force_world @ y_s]), force_world
+
+
+def test_force_field_totals_match_mujoco_contact_forces(env):
+    # the sensor frame of the left pad in this pose, from the scene's geometry:
+    # the gel faces -y world (towards the probe), rows run along +x world (y_s),
+    # columns along -z world (x_s)
+    press(env, 0.0, 0.0)
+    cam = env.data.site_xmat[env.sensors[0].site_id].reshape(3, 3)
+    np.testing.assert_allclose(cam[:, 0], [0, 0, -1], atol=0.01)  # x_s
+    np.testing.assert_allclose(-cam[:, 1], [1, 0, 0], atol=0.01)  # y_s
+    np.testing.assert_allclose(-cam[:, 2], [0, -1, 0], atol=0.01)  # z_s, out of the gel
+    probe = env.model.body("probe").id
+    for offset, press_m in (((0.001, 0.002), 0.0005), ((0.001, 0.002), 0.0015),
+                            ((0.001, 0.002), 0.003), ((-0.003, 0.004), 0.002)):
+        obs = press(env, *offset, press_m=press_m)
+        physics, force_world = mujoco_gel_force_in_sensor_frame(env)
+        # the probe pushes the gel away from itself: along +y world, into the pad
+        assert force_world[1] > 0.1, force_world
+        # an independent check of the sum: MuJoCo's external force on the probe
+        # body (its only contact is the gel) is the opposite of the force on the gel
+        assert all(env.sensors[0].geom_id in g for g in env.data.contact.geom[: env.data.ncon])
+        mujoco.mj_rnePostConstraint(env.model, env.data)
+        np.testing.assert_allclose(-env.data.cfrc_ext[probe][3:], force_world,
+                                   rtol=1e-6, atol=1e-9)
+        # the taxel field spreads exactly these totals: [normal, shear_x, shear_y]
+        measured = obs["tactile_ff"].astype(np.float64).sum(axis=(0, 1))
+        np.testing.assert_allclose(measured, physics, rtol=1e-5, atol=1e-6,
+                                   err_msg=f"offset {offset}, press {press_m}")
 
 
 @pytest.mark.parametrize("direction", [+1.0, -1.0])

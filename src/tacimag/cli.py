@@ -59,11 +59,21 @@ def cmd_collect(args) -> int:
         from tacimag.data import EpisodeStore
 
         total = max(0, total - len(EpisodeStore.open(args.out)))
-    with tqdm(total=total, desc=f"collect {args.task}", unit="ep") as bar:
+    bars = []  # opened at the first stored episode: a refusal prints only its own line
+
+    def progress(n: int) -> None:
+        if not bars:
+            bars.append(tqdm(total=total, desc=f"collect {args.task}", unit="ep"))
+        bars[0].update(n)
+
+    try:
         store = collect(args.task, args.episodes, args.out, seed=args.seed,
                         workers=args.workers, mode=mode, preset=args.preset,
-                        keep_failures=args.keep_failures, progress=bar.update,
+                        keep_failures=args.keep_failures, progress=progress,
                         **_sim_overrides(args))
+    finally:
+        for bar in bars:
+            bar.close()
     rate = expert_success_rate(store)
     rate_text = f", expert success {rate:.0%}" if rate is not None else ""
     print(f"wrote {len(store)} episodes, {store.n_steps} steps to {args.out}{rate_text}")
