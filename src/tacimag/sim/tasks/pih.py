@@ -13,8 +13,9 @@ Expert (privileged state, reacts to contact): it approaches the hole with a
 2.5-4 mm lateral error in a random direction (more than the clearance, so the
 peg lands on the rim), descends until the physics reports peg-block contact,
 then lifts 3 mm, moves onto the true hole axis and inserts. The moment of
-contact, and so the correction, is what touch shows and the wrist camera barely
-does.
+contact is what touch shows; the direction of the correction the cameras show
+as well (``scripts/decision_probe.py``: a linear probe on the wrist image at the
+first touch finds it to a median 5 deg, on TacFF to 18 deg).
 """
 
 from __future__ import annotations

@@ -1,0 +1,110 @@
+"""Which sensor tells the scripted expert's decision? A linear probe per sensor.
+
+Issue 9 asks that every decision a policy must copy be readable from what the
+robot senses, not from privileged simulator state. This script measures it: it
+runs the expert, records each sensor's observation at the moment the expert
+decides, and fits a ridge probe (per sensor, episodes held out by 5-fold
+cross-validation) from that observation to the decision:
+
+* ``pih``, ``usb``, ``plug``: the lateral correction the expert makes after the
+  first touch (the direction from the part's tip to the hole's axis). Score:
+  the median angle between the probe's and the true direction, and the
+  fraction within 45 deg (a blind guess: 90 deg and 0.25).
+* ``sorting``, ``sorting_blind``: the ball's identity (which bowl), at the
+  first step the pads feel the ball, before the expert lifts it. Score: the
+  held-out accuracy (a blind guess: the larger class's share).
+
+A linear probe is a lower bound on what a policy's encoder can read.
+
+    python scripts/decision_probe.py --task pih --episodes 300
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+
+from tacimag.sim import make
+
+SENSORS = ("rgb_wrist", "rgb_front", "tactile_ff", "tactile_rgb")
+INSERTION = ("pih", "usb", "plug")
+SORTING = ("sorting", "sorting_blind")
+
+
+def needed_correction(env) -> np.ndarray:
+    """(2,) metres: from the part's tip to the hole's axis, in the table plane."""
+    task = env.task
+    if task.name == "pih":
+        return task.hole_bottom(env)[:2] - task.peg_bottom(env)[:2]
+    return task.port_mouth(env)[0][:2] - task.plug_tip(env)[0][:2]
+
+
+def record(task: str, episodes: int) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """Observations at the decision and the decision: (sensor -> (N, D), (N, k))."""
+    env = make(task)
+    observed = {key: [] for key in SENSORS}
+    decisions = []
+    for seed in range(episodes):
+        obs, _ = env.reset(seed=seed)
+        expert = env.task.expert(env, np.random.default_rng(seed))
+        for _ in range(env.task.max_episode_steps):
+            before = expert.phase
+            obs, *_ = env.step(expert.act(obs))
+            if task in INSERTION:
+                decided = before == "descend" and expert.phase == "correct"
+                decision = needed_correction(env)
+            else:
+                # the first step both pads feel the ball: grasped, not yet lifted
+                decided = before == "close" and obs["tactile_ff"][..., 0].sum() > 0.5
+                decision = np.array([1.0 if env.task.identity == "golf" else -1.0])
+            if decided:
+                for key in SENSORS:
+                    observed[key].append(obs[key].astype(np.float32).ravel())
+                decisions.append(decision)
+                break
+    env.close()
+    return {k: np.array(v) for k, v in observed.items()}, np.array(decisions)
+
+
+def ridge_predictions(features: np.ndarray, targets: np.ndarray, lam: float = 100.0,
+                      folds: int = 5) -> np.ndarray:
+    """Held-out predictions (N, k) of a ridge probe on standardised features.
+
+    Kernel form: the features (up to 57,600) far outnumber the episodes.
+    """
+    predictions = np.zeros_like(targets)
+    fold_of = np.arange(len(features)) % folds
+    for fold in range(folds):
+        test = fold_of == fold
+        mean, std = features[~test].mean(0), features[~test].std(0) + 1e-6
+        train_x, test_x = (features[~test] - mean) / std, (features[test] - mean) / std
+        gram = train_x @ train_x.T
+        dual = np.linalg.solve(gram + lam * np.eye(len(gram)), targets[~test])
+        predictions[test] = test_x @ (train_x.T @ dual)
+    return predictions
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--task", required=True, choices=INSERTION + SORTING)
+    parser.add_argument("--episodes", type=int, default=300)
+    args = parser.parse_args()
+    observed, decisions = record(args.task, args.episodes)
+    print(f"{args.task}: {len(decisions)} decisions from {args.episodes} expert episodes")
+    for key in SENSORS:
+        predicted = ridge_predictions(observed[key], decisions)
+        if args.task in INSERTION:
+            cosine = (predicted * decisions).sum(1) / (
+                np.linalg.norm(predicted, axis=1) * np.linalg.norm(decisions, axis=1) + 1e-12)
+            angle = np.degrees(np.arccos(np.clip(cosine, -1.0, 1.0)))
+            print(f"  {key:12s} median angle error {np.median(angle):5.1f} deg, "
+                  f"within 45 deg {np.mean(angle < 45):.2f}")
+        else:
+            accuracy = np.mean(np.sign(predicted[:, 0]) == decisions[:, 0])
+            majority = max(np.mean(decisions[:, 0] > 0), np.mean(decisions[:, 0] < 0))
+            print(f"  {key:12s} identity accuracy {accuracy:.2f} (majority class {majority:.2f})")
+
+
+if __name__ == "__main__":
+    main()
