@@ -252,3 +252,30 @@ def test_newcombe_interval_known_values():
     assert (round(low, 4), round(high, 4)) == (0.0524, 0.3339)
     low, high = newcombe_interval(10, 20, 10, 20)
     assert low < 0 < high
+
+
+def test_frames_resized_once_before_training_encode_as_a_query_does(world, runs):
+    """train_policy resizes the dataset's camera once; a query resizes inside encode.
+    Both must give the policy the same input, or training and rollouts disagree."""
+    import torch
+
+    from tacimag.data.store import EpisodeStore
+    from tacimag.policy.model import resize_camera
+    from tacimag.policy.train import _resized
+
+    policy = load_policy(runs["vision"]).eval()
+    size = policy.config.image_size
+    ep = EpisodeStore.open(world["data"]).episode(0, keys=["rgb_wrist", "ee_pos", "ee_quat"])
+    raw = ep["rgb_wrist"][:6]
+    assert raw.shape[1:3] != tuple(size)
+    once = _resized(raw, size, chunk=4)  # chunked as a large dataset would be
+    assert once.shape[1:3] == tuple(size) and once.dtype == np.uint8
+    np.testing.assert_array_equal(once, resize_camera(torch.from_numpy(raw), size).numpy())
+    def two_steps(frames):  # (6, ...) -> (3, T_obs=2, ...)
+        return torch.from_numpy(np.stack([frames[:3], frames[3:6]], 1))
+
+    state = {k: two_steps(ep[k][:6]) for k in ("ee_pos", "ee_quat")}
+    with torch.no_grad():
+        from_raw = policy.encode({**state, "rgb_wrist": two_steps(raw)}, train=False)
+        from_once = policy.encode({**state, "rgb_wrist": two_steps(once)}, train=False)
+    torch.testing.assert_close(from_raw, from_once, rtol=0, atol=0)

@@ -1,9 +1,11 @@
 """``tacimag bench policy``: stage-2 training step time and policy query latency.
 
 Built with the simulator presets' shapes and random inputs (no dataset needed).
-For ``*_imag`` the training step is timed as training runs it: on imagined
-tactile precomputed over the dataset (``imagination_samples`` per frame), with
-that one-off cost reported per frame beside it; with ``imagination_samples=0``
+The training step is timed as training runs it: on camera frames already
+resized to the preset's ``image_size`` (``train_policy`` resizes a dataset
+once) and, for ``*_imag``, on imagined tactile precomputed over the dataset
+(``imagination_samples`` per frame), with that one-off cost reported per frame
+beside it; with ``imagination_samples=0``
 the frozen model runs inside every step, as the paper's code does.
 A *query* is what a robot pays every ``n_action_steps`` control steps: imagine
 the tactile of the 2 observation steps (``*_imag``), encode, and denoise the
@@ -20,7 +22,7 @@ from diffusers import DDPMScheduler
 
 from tacimag.imagination.bench import _synthetic as synthetic_imagination
 from tacimag.policy.config import TACTILE_CONFIGS, PolicyConfig
-from tacimag.policy.model import DiffusionPolicy, PolicySpec
+from tacimag.policy.model import DiffusionPolicy, PolicySpec, resize_camera
 from tacimag.policy.tactile import (
     IMAGINED_KEY,
     ImaginedTactile,
@@ -101,6 +103,11 @@ def bench_one(tactile: str, preset: str = "quick", train_repeats: int = 3,
     trained, precompute_ms = policy, None
     if isinstance(policy.tactile, ImaginedTactile) and policy.config.imagination_samples > 0:
         trained, batch, precompute_ms = _precomputed(policy, batch, preset)
+    size = policy.config.image_size
+    if size:  # train_policy resizes the dataset's camera once, before training
+        camera = batch["rgb_wrist"]
+        batch = {**batch, "rgb_wrist": resize_camera(camera.flatten(0, 1), size).reshape(
+            *camera.shape[:2], *size, 3)}
     optimizer = torch.optim.AdamW([p for p in policy.parameters() if p.requires_grad], lr=1e-4)
 
     def train_step():

@@ -77,6 +77,18 @@ class ForceFieldEncoder(nn.Module):
         return self.proj(self.net(x).mean(dim=(2, 3)))
 
 
+def resize_camera(camera: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    """(N, H, W, 3) uint8 -> (N, h, w, 3) uint8: antialiased bilinear, rounded back to grey levels.
+
+    Rounding makes a dataset resized once before training (``train_policy``)
+    bit-identical to the same frames resized inside ``encode`` at every query.
+    """
+    images = camera.permute(0, 3, 1, 2).float()
+    images = F.interpolate(images, size=tuple(size), mode="bilinear", align_corners=False,
+                           antialias=True)
+    return images.round_().clamp_(0, 255).to(torch.uint8).permute(0, 2, 3, 1).contiguous()
+
+
 def _minmax(x: torch.Tensor, low: torch.Tensor, high: torch.Tensor) -> torch.Tensor:
     return 2.0 * (x - low) / (high - low) - 1.0
 
@@ -138,11 +150,10 @@ class DiffusionPolicy(nn.Module):
         obs = {k: v.to(device) for k, v in strip_tactile(obs, self.tactile.reads).items()}
         camera = obs[self.spec.camera_key]
         b, t = camera.shape[:2]
-        images = uint8_to_unit(camera.reshape(b * t, *camera.shape[2:]))
-        if self.config.image_size and tuple(images.shape[2:]) != tuple(self.config.image_size):
-            images = F.interpolate(images, size=self.config.image_size, mode="bilinear",
-                                   align_corners=False, antialias=True)
-        images = crop_images(images, self.crop, train=train, generator=generator)
+        camera = camera.reshape(b * t, *camera.shape[2:])
+        if self.config.image_size and tuple(camera.shape[1:3]) != tuple(self.config.image_size):
+            camera = resize_camera(camera, self.config.image_size)
+        images = crop_images(uint8_to_unit(camera), self.crop, train=train, generator=generator)
         features = [self.vision_encoder(images)]
         given = self.tactile(obs, generator)
         if given is not None:

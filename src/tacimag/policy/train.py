@@ -23,7 +23,7 @@ from tacimag.imagination.pretrained import check_model_folder
 from tacimag.models.checkpoint import CheckpointError, write_tensors
 from tacimag.models.training import TrainSettings, check_run_folder, run_training
 from tacimag.policy.config import PolicyConfig
-from tacimag.policy.model import DiffusionPolicy, fit_policy_spec
+from tacimag.policy.model import DiffusionPolicy, fit_policy_spec, resize_camera
 from tacimag.policy.pretrained import file_sha256, make_tactile_source, save_policy
 from tacimag.policy.tactile import IMAGINED_KEY, PrecomputedImagination
 
@@ -41,6 +41,13 @@ def check_imagination_matches(source, store: EpisodeStore, camera: str) -> None:
     if shape != tuple(spec.camera_shape):
         raise CheckpointError(f"imagination model expects {spec.camera_key} of "
                               f"{tuple(spec.camera_shape)} px, the data holds {shape}")
+
+
+def _resized(camera: np.ndarray, size: tuple[int, int], chunk: int = 1024) -> np.ndarray:
+    """(N, H, W, 3) uint8 -> (N, h, w, 3) uint8, as ``encode`` resizes a query's frames."""
+    parts = [resize_camera(torch.from_numpy(camera[i : i + chunk]), size).numpy()
+             for i in range(0, len(camera), chunk)]
+    return np.concatenate(parts) if parts else camera
 
 
 def train_policy(data: str, out: str, config: PolicyConfig, imagination: str | None = None,
@@ -106,6 +113,9 @@ def train_policy(data: str, out: str, config: PolicyConfig, imagination: str | N
                            config.modality, tactile_values)
     policy = DiffusionPolicy(config, spec, training_source)
 
+    if config.image_size and tuple(data_arrays[camera].shape[1:3]) != tuple(config.image_size):
+        # once, not in every batch: ~15-20% of a vision step at batch 64 (BENCHMARKS.md)
+        data_arrays[camera] = _resized(data_arrays[camera], config.image_size)
     episode_ends = np.cumsum([len(store.episode(i, keys=["action"])["action"]) for i in all_ids])
     train_sampler = SequenceSampler(data_arrays, episode_ends, obs_keys, n_obs=config.n_obs_steps,
                                     horizon=config.horizon, episodes=train_ids)
