@@ -107,11 +107,11 @@ def test_train_policy_refuses_a_bad_imagination_path(tmp_path, capsys, data, mak
 
 
 @pytest.mark.parametrize("extra, expected", [
-    (["--inits", "0"], "--inits must be >= 1, got 0"),
-    (["--checkpoints", "0"], "--checkpoints must be >= 1, got 0"),
-    (["--checkpoints", "-2"], "--checkpoints must be >= 1, got -2"),
-    (["--workers", "0"], "--workers must be >= 1, got 0"),
-    (["--videos", "-1"], "--videos must be >= 0, got -1"),
+    (["--inits", "0"], "inits must be >= 1, got 0"),
+    (["--checkpoints", "0"], "checkpoints must be >= 1, got 0"),
+    (["--checkpoints", "-2"], "checkpoints must be >= 1, got -2"),
+    (["--workers", "0"], "workers must be >= 1, got 0"),
+    (["--videos", "-1"], "videos must be >= 0, got -1"),
 ])
 def test_evaluate_refuses_bad_numbers(tmp_path, capsys, extra, expected):
     # the arguments are checked before the run is read, so any folder shows it is left alone

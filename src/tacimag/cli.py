@@ -109,13 +109,13 @@ def cmd_render(args) -> int:
     episode = store.episode(args.episode)
     extra = None
     if args.imagination:
-        from tacimag.evaluation.fidelity import check_model_matches_data, imagine_frames
+        from tacimag.evaluation.fidelity import check_model_matches_data
         from tacimag.imagination.pretrained import load_pretrained
 
         model = load_pretrained(args.imagination)
         check_model_matches_data(model, store)
         key = model.spec.target_key
-        extra = {f"imagined {key.replace('tactile_', '')}": imagine_frames(model, episode)}
+        extra = {f"imagined {key.replace('tactile_', '')}": model.imagine_dataset(episode)[:, 0]}
     out = render_episode(episode, args.out, fps=args.fps, overwrite=args.overwrite, extra=extra)
     print(f"wrote {out}")
     return 0
@@ -258,15 +258,6 @@ def cmd_demo(args) -> int:
     return 0
 
 
-def _check_at_least(args, minimums: dict[str, int]) -> None:
-    """Each integer option ``--name`` is at least its minimum."""
-    for name, minimum in minimums.items():
-        value = getattr(args, name)
-        if value < minimum:
-            flag = "--" + name.replace("_", "-")
-            raise ValueError(f"{flag} must be >= {minimum}, got {value}")
-
-
 def cmd_train_policy(args) -> int:
     from tacimag.policy.config import PolicyConfig
     from tacimag.policy.train import train_policy
@@ -291,7 +282,6 @@ def cmd_train_policy(args) -> int:
 def cmd_evaluate(args) -> int:
     from tacimag.evaluation.rollout import evaluate_policy, format_eval
 
-    _check_at_least(args, {"checkpoints": 1, "inits": 1, "workers": 1, "videos": 0})
     report = evaluate_policy(args.run, checkpoints=args.checkpoints, inits=args.inits,
                              workers=args.workers, videos=args.videos)
     if args.json:

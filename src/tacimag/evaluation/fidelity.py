@@ -53,17 +53,6 @@ def check_model_matches_data(model: TactileImagination, store: EpisodeStore) -> 
         )
 
 
-def imagine_frames(model: TactileImagination, frames: dict[str, np.ndarray], seed: int = 0,
-                   batch_size: int = 64) -> np.ndarray:
-    generator = torch.Generator().manual_seed(seed)
-    n = len(frames[model.spec.camera_key])
-    parts = []
-    for start in range(0, n, batch_size):
-        batch = {k: frames[k][start : start + batch_size] for k in model.required_keys}
-        parts.append(model.imagine(batch, generator=generator))
-    return np.concatenate(parts)
-
-
 def _episodes_of_split(meta: dict, store: EpisodeStore, split: str) -> list[int]:
     data = meta.get("data", {})
     train_ids, val_ids = data.get("train_episodes"), data.get("val_episodes")
@@ -185,7 +174,7 @@ def evaluate_imagination(model_dir: str, data: str, split: str = "val", out: str
         keep = np.linspace(0, len(frames[spec.target_key]) - 1, max_frames).astype(int)
         frames = {k: v[keep] for k, v in frames.items()}
     real = frames[spec.target_key]
-    imagined = imagine_frames(model, frames, seed)
+    imagined = model.imagine_dataset(frames, 1, seed, batch_size=64)[:, 0]
     train_ids = meta.get("data", {}).get("train_episodes") or list(range(len(store)))
     train = load_frames(store, [spec.target_key], train_ids[:200])
     train_target = train[spec.target_key]

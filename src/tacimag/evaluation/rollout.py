@@ -99,12 +99,12 @@ def evaluate_policy(run_dir: str, checkpoints: int = 10, inits: int = 50, worker
     from tacimag.data.store import EpisodeStore
     from tacimag.evaluation.video import write_frames
     from tacimag.models.checkpoint import CheckpointError, write_json
+    from tacimag.models.validation import check_int
     from tacimag.policy.pretrained import policy_checkpoints, read_policy_config
 
     for name, value, least in (("checkpoints", checkpoints, 1), ("inits", inits, 1),
                                ("workers", workers, 1), ("videos", videos, 0)):
-        if not isinstance(value, int) or value < least:
-            raise ValueError(f"{name} must be an integer >= {least}, got {value!r}")
+        check_int(name, value, least)
     meta = read_policy_config(run_dir)
     kept = policy_checkpoints(run_dir)
     if not kept:

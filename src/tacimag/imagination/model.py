@@ -237,6 +237,33 @@ class TactileImagination(nn.Module):
             return np.round(out).astype(np.uint8)
         return out.astype(np.float32)
 
+    @torch.no_grad()
+    def imagine_dataset(self, frames: dict[str, np.ndarray], samples: int = 1, seed: int = 0,
+                        num_steps: int | None = None, batch_size: int = 256,
+                        progress=None) -> np.ndarray:
+        """Imagine every frame of a dataset ``samples`` times, in large batches.
+
+        frames: the required keys as (N, ...) arrays. Returns
+        (N, samples, *tactile_shape) in dataset units; the samples of a frame
+        differ by their initial noise. ``batch_size`` frames (x ``samples``)
+        go through the model at a time; ``progress(n)`` is called per batch.
+        """
+        keys = self.required_keys
+        n = len(frames[keys[0]])
+        generator = torch.Generator().manual_seed(seed)
+        out = None
+        for start in range(0, n, batch_size):
+            rows = slice(start, min(n, start + batch_size))
+            chunk = {k: np.repeat(frames[k][rows], samples, axis=0) for k in keys}
+            imagined = self.imagine(chunk, num_steps, generator)
+            imagined = imagined.reshape(-1, samples, *imagined.shape[1:])
+            if out is None:
+                out = np.empty((n, samples, *imagined.shape[2:]), imagined.dtype)
+            out[rows] = imagined
+            if progress is not None:
+                progress(rows.stop - rows.start)
+        return out
+
     @property
     def required_keys(self) -> tuple[str, ...]:
         return (self.spec.camera_key, *self.spec.state_keys)

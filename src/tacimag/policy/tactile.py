@@ -83,30 +83,12 @@ class ImaginedTactile(TactileSource):
             tactile = tactile.round().to(torch.uint8)
         return tactile.reshape(b, t, *tactile.shape[1:]).to(device)
 
-    @torch.no_grad()
     def imagine_frames(self, frames: dict[str, np.ndarray], samples: int, seed: int,
-                       batch_size: int = 256, progress=None) -> np.ndarray:
-        """Imagine the tactile of every frame of a dataset, ``samples`` times.
-
-        frames: the model's required keys as (N, ...) arrays. Returns
-        (N, samples, *tactile_shape) in dataset units: what this source would
-        give for each frame, drawn ``samples`` times (different initial noise).
-        """
-        keys = self.model.required_keys
-        n = len(frames[keys[0]])
-        generator = torch.Generator().manual_seed(seed)
-        out = None
-        for start in range(0, n, batch_size):
-            rows = slice(start, min(n, start + batch_size))
-            chunk = {k: np.repeat(frames[k][rows], samples, axis=0) for k in keys}
-            imagined = self.model.imagine(chunk, self.num_steps, generator)
-            imagined = imagined.reshape(-1, samples, *imagined.shape[1:])
-            if out is None:
-                out = np.empty((n, samples, *imagined.shape[2:]), imagined.dtype)
-            out[rows] = imagined
-            if progress is not None:
-                progress(rows.stop - rows.start)
-        return out
+                       progress=None) -> np.ndarray:
+        """(N, samples, *tactile_shape): every dataset frame imagined ``samples``
+        times with this source's DDIM steps (``TactileImagination.imagine_dataset``)."""
+        return self.model.imagine_dataset(frames, samples, seed, self.num_steps,
+                                          progress=progress)
 
 
 class PrecomputedImagination(TactileSource):
