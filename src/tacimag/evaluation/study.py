@@ -37,7 +37,11 @@ class StudySettings:
     """Sizes of one study (the ``quick`` preset fits a 2-core CPU)."""
 
     episodes: int = 50
-    imagination_steps: int = 1500
+    # 5,000: at 1,500 the sorting TacFF model drew no dimple texture at all, and
+    # ff_imag fell below vision; by 5,000 it draws the golf ball's texture on
+    # held-out episodes and beats the nearest-neighbour baseline on contact
+    # frames (docs/results.md); ~15-25 min a model on one core
+    imagination_steps: int = 5000
     # 4,000 steps at batch 32: sorting's vision and ff_real policies have
     # plateaued by 3,000 (docs/results.md); ~11 min a policy on one core
     policy_steps: int = 4000

@@ -67,7 +67,7 @@ class ImaginationConfig:
     num_inference_steps: int = 10
     state_embed_dim: int = 64
 
-    steps: int = 3000
+    steps: int = 5000
     batch_size: int = 64
     lr: float = 3e-4
     weight_decay: float = 1e-6
@@ -84,7 +84,7 @@ class ImaginationConfig:
     def quick(cls, modality: str = "tacff", **overrides) -> ImaginationConfig:
         base = cls(modality=modality)
         if modality == "tacrgb":
-            base = replace(base, block_channels=(32, 64, 128), steps=3000)
+            base = replace(base, block_channels=(32, 64, 128))
         return replace(base, **overrides)
 
     @classmethod
