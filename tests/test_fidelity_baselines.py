@@ -233,7 +233,7 @@ def test_a_perfect_tacff_model_beats_both_baselines_on_contact_frames():
     assert rep["contact"]["compared_with"] == ["baseline_train_mean", "baseline_nn"]
     assert rep["beats_baselines_on_contact"] == {
         "force_cosine": True, "mae_n": True, "total_normal_mae_n": True,
-        "contact_accuracy": True}
+        "roughness_mae": True, "contact_accuracy": True}
     # the NN baseline is a real (imperfect) predictor, better than the mean
     c = rep["contact"]["baselines"]
     assert 0.0 < c["baseline_nn"]["force_cosine"] < 1.0
@@ -287,9 +287,9 @@ def test_metrics_json_keeps_its_old_keys_and_values_tacff():
     assert OLD_FF_SETTINGS <= set(rep["settings"])
     assert rep["settings"]["nearest_neighbour"]["n_train_frames"] == 300
     for name in ("model", "baseline_zero", "baseline_train_mean", "baseline_nn"):
-        assert set(rep[name]) == OLD_FF_ROW
+        assert set(rep[name]) == OLD_FF_ROW | {"roughness_mae"}  # the texture error added
         contact = rep["contact"]["model"] if name == "model" else rep["contact"]["baselines"][name]
-        assert set(contact) == OLD_FF_ROW  # the contact rows have the same fields
+        assert set(contact) == set(rep[name])  # the contact rows have the same fields
     cos = M.force_direction_cosine(t.real, imagined)
     err = M.force_field_errors(t.real, imagined)
     assert rep["model"]["force_cosine"] == pytest.approx(cos["cosine"])
@@ -354,3 +354,30 @@ def test_markdown_table_has_contact_and_nn_rows_and_notes():
     old = {k: v for k, v in rep.items() if k not in ("contact", "beats_baselines_on_contact",
                                                      "baseline_nn")}
     assert "(contact frames)" not in M.format_markdown_table(old)
+
+
+# --- texture -----------------------------------------------------------------------------
+def _pressed_sphere(dimpled: bool) -> np.ndarray:
+    """(10, 14, 3) newtons: a smooth pressure bump, optionally with a dimple pattern."""
+    i, j = np.meshgrid(np.arange(10), np.arange(14), indexing="ij")
+    normal = np.exp(-((i - 4.5) ** 2 + (j - 6.5) ** 2) / 12.0)
+    if dimpled:
+        normal = normal * (1.0 + 0.4 * ((i + j) % 2))  # a checkerboard of dimples
+    field = np.zeros((10, 14, 3))
+    field[..., 0] = 2.0 * normal / normal.sum()
+    return field
+
+
+def test_roughness_tells_a_textured_field_from_a_smooth_one_at_the_same_force():
+    smooth, dimpled = _pressed_sphere(False), _pressed_sphere(True)
+    assert smooth[..., 0].sum() == pytest.approx(dimpled[..., 0].sum())
+    rough = M.normal_roughness(np.stack([smooth, dimpled, np.zeros_like(smooth)]))
+    assert rough[1] > 3 * rough[0] > 0
+    assert rough[2] == 0.0  # no contact, no texture
+    # scale-free: the same texture pressed twice as hard is as rough
+    assert M.normal_roughness(2 * dimpled[None])[0] == pytest.approx(rough[1])
+    # per-cell errors barely see the texture, the roughness error does
+    errors = M.force_field_errors(dimpled[None], smooth[None])
+    assert errors["total_normal_mae_n"] == pytest.approx(0.0, abs=1e-12)
+    assert errors["roughness_mae"] == pytest.approx(rough[1] - rough[0])
+    assert M.force_field_errors(dimpled[None], dimpled[None])["roughness_mae"] == 0.0

@@ -165,12 +165,21 @@ def force_field_errors(real, imagined, threshold: float = DEFAULT_CONTACT_NORMAL
     * ``contact_accuracy``: a frame is *in contact* when its total normal force is
       strictly greater than ``threshold`` newtons (default 0.05 N); the fraction of
       frames where the imagined contact state equals the real one.
+    * ``roughness_mae``: the mean over frames of ``|roughness_real -
+      roughness_imagined|`` (:func:`normal_roughness`, dimensionless): whether the
+      imagined field has the real one's texture.
 
     Returns:
-        ``{"mae_n", "total_normal_mae_n", "contact_accuracy", "contact_threshold_n",
-        "n_frames", "n_contact_frames_real", "n_contact_frames_imagined"}``.
+        ``{"mae_n", "total_normal_mae_n", "contact_accuracy", "roughness_mae",
+        "contact_threshold_n", "n_frames", "n_contact_frames_real",
+        "n_contact_frames_imagined"}``.
     """
     r, m = _force_pair(real, imagined)
+
+    def grid(frames) -> np.ndarray:  # (N, rows, cols, 3): roughness needs the cells' layout
+        frames = np.asarray(frames)
+        return frames[None] if frames.ndim == 3 else frames
+
     tr = r[..., 0].sum(axis=1)
     tm = m[..., 0].sum(axis=1)
     cr = tr > float(threshold)
@@ -179,11 +188,30 @@ def force_field_errors(real, imagined, threshold: float = DEFAULT_CONTACT_NORMAL
         "mae_n": float(np.abs(r - m).mean()),
         "total_normal_mae_n": float(np.abs(tr - tm).mean()),
         "contact_accuracy": float((cr == cm).mean()),
+        "roughness_mae": float(np.abs(normal_roughness(grid(real), threshold)
+                                      - normal_roughness(grid(imagined), threshold)).mean()),
         "contact_threshold_n": float(threshold),
         "n_frames": len(r),
         "n_contact_frames_real": int(cr.sum()),
         "n_contact_frames_imagined": int(cm.sum()),
     }
+
+
+def normal_roughness(frames, threshold: float = DEFAULT_CONTACT_NORMAL_N) -> np.ndarray:
+    """(N, 10, 14, 3) newtons -> (N,) dimensionless: how textured each pressure field is.
+
+    The sum over interior cells of |discrete Laplacian| of the normal channel,
+    divided by the frame's total normal force; 0 for frames without contact
+    (total <= ``threshold``). A smooth pressed sphere scores ~0.43 on the sorting
+    pad and the dimpled golf ball ~0.70: it is the ball's texture, which total
+    force and per-cell errors average away.
+    """
+    normal = np.asarray(frames, dtype=np.float64)[..., 0]
+    laplacian = (4 * normal[:, 1:-1, 1:-1] - normal[:, :-2, 1:-1] - normal[:, 2:, 1:-1]
+                 - normal[:, 1:-1, :-2] - normal[:, 1:-1, 2:])
+    total = normal.reshape(len(normal), -1).sum(1)
+    rough = np.abs(laplacian).reshape(len(normal), -1).sum(1) / np.maximum(total, 1e-12)
+    return np.where(total > float(threshold), rough, 0.0)
 
 
 # =================================================================================
@@ -837,9 +865,10 @@ def nearest_neighbour_predictions(train_images, train_state, train_tactile, imag
 # --- which is better ------------------------------------------------------------------
 # +1: higher is better, -1: lower is better (the metrics of a report row)
 METRIC_DIRECTIONS = {"force_cosine": 1, "mae_n": -1, "total_normal_mae_n": -1,
-                     "contact_accuracy": 1, "ssim": 1, "contact_ssim": 1, "psnr_db": 1,
-                     "lpips": -1}
+                     "roughness_mae": -1, "contact_accuracy": 1, "ssim": 1, "contact_ssim": 1,
+                     "psnr_db": 1, "lpips": -1}
 _METRIC_BEST = {"force_cosine": 1.0, "mae_n": 0.0, "total_normal_mae_n": 0.0,
+                "roughness_mae": 0.0,
                 "contact_accuracy": 1.0, "ssim": 1.0, "contact_ssim": 1.0,
                 "psnr_db": PSNR_CAP_DB, "lpips": 0.0}
 _BEST_TOL = 1e-6
@@ -886,13 +915,14 @@ def _tacff_row(real, pred, cos_threshold, contact_n) -> dict:
     if len(real) == 0:
         return {"force_cosine": float("nan"), "force_cosine_n_cells": 0,
                 "force_cosine_n_frames": 0, "mae_n": float("nan"),
-                "total_normal_mae_n": float("nan"), "contact_accuracy": float("nan")}
+                "total_normal_mae_n": float("nan"), "roughness_mae": float("nan"),
+                "contact_accuracy": float("nan")}
     cos = force_direction_cosine(real, pred, threshold=cos_threshold)
     err = force_field_errors(real, pred, contact_n)
     return {"force_cosine": cos["cosine"], "force_cosine_n_cells": cos["n_cells"],
             "force_cosine_n_frames": cos["n_frames"], "mae_n": err["mae_n"],
             "total_normal_mae_n": err["total_normal_mae_n"],
-            "contact_accuracy": err["contact_accuracy"]}
+            "roughness_mae": err["roughness_mae"], "contact_accuracy": err["contact_accuracy"]}
 
 
 def _tacrgb_values(real, pred, mask, use_lpips) -> dict:
@@ -1082,9 +1112,11 @@ def format_markdown_table(report: dict) -> str:
     notes = []
     if mod == "tacff":
         s = report["settings"]
-        head = ["", "force cosine", "MAE (N)", "total normal MAE (N)", "contact accuracy"]
+        head = ["", "force cosine", "MAE (N)", "total normal MAE (N)", "roughness MAE",
+                "contact accuracy"]
         body = [[label, _fmt(r["force_cosine"], 3), _fmt(r["mae_n"], 4),
-                 _fmt(r["total_normal_mae_n"], 4), _fmt(r["contact_accuracy"], 3)]
+                 _fmt(r["total_normal_mae_n"], 4), _fmt(r.get("roughness_mae"), 3),
+                 _fmt(r["contact_accuracy"], 3)]
                 for label, r in rows]
         r0 = report["model"]
         notes.append(
@@ -1092,7 +1124,8 @@ def format_markdown_table(report: dict) -> str:
             f"{r0['force_cosine_n_frames']} frames) whose real force exceeds "
             f"{_fmt(s['force_cosine_threshold_n'], 4)} N; contact accuracy: predicted vs real "
             f"contact state, contact = total normal force > {s['contact_threshold_n']:g} N; "
-            f"{report['n_frames']} frames.")
+            f"{report['n_frames']} frames. Roughness: |Laplacian| of the normal field over "
+            "its total (the texture, e.g. a golf ball's dimples); MAE of it per frame.")
         accuracy = "; there, contact accuracy is the fraction also predicted in contact"
     else:
         lp = report.get("lpips", {})
