@@ -216,12 +216,9 @@ def test_store_chunk_damage_never_crashes_or_hangs(store_chunk_fuzz):
     assert_no_crash_or_hang(store_chunk_fuzz)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "EpisodeStore.episode / LazyArray._read (src/tacimag/data/store.py) decode chunks "
-    "without comparing them to the store's recorded crc32: a byte flipped inside a "
-    "chunk's compressed payload can decode to different values that are returned "
-    "silently (9 of these 60 cases); only EpisodeStore.verify() checks the checksums"))
 def test_store_chunk_damage_is_never_read_silently(store_chunk_fuzz):
+    # every read compares each chunk it decodes with the recorded crc32 (9 of these 60
+    # cases decode to other values and were returned silently before)
     assert not store_chunk_fuzz["wrong"], "\n".join(store_chunk_fuzz["wrong"])
 
 

@@ -209,6 +209,46 @@ def test_byte_flip_is_refused_by_verify(store_path, key, chunk, offset):
     assert "does not match its recorded checksum" in msg or "cannot be decoded" in msg
 
 
+@pytest.mark.parametrize(
+    "key, chunk, offset, episode_index, where",
+    [
+        ("rgb_wrist", "5.0.0.0", None, 2, "(row 5, episode 2)"),  # raw frame
+        ("ee_pos", "0.0", 40, 1, "(rows 0-8, episodes 0-2)"),  # in the zstd stream
+    ],
+)
+def test_byte_flip_is_refused_by_every_read(store_path, key, chunk, offset, episode_index, where):
+    # both flips decode, to other values: reads compare each chunk with its recorded
+    # CRC-32 before returning any of its rows
+    flip_byte(store_path / "data" / key / chunk, offset)
+    store = EpisodeStore.open(store_path)
+    rows = store.episode_slice(episode_index)
+    reads = [lambda: store.episode(episode_index), lambda: store.get(key)[rows.start],
+             lambda: store.get(key)[rows], lambda: store.get(key)[[rows.start, 0]],
+             lambda: np.asarray(store.get(key))]
+    for read in reads:
+        with pytest.raises(DatasetError) as err:
+            read()
+        msg = str(err.value)
+        assert "\n" not in msg and f"data/{key} chunk {chunk} {where} " in msg, msg
+        assert "does not match its recorded checksum" in msg
+    # the other arrays and the chunks left alone still read
+    others = [k for k in store.keys() if k != key]
+    assert set(store.episode(episode_index, keys=others)) == set(others)
+    if key == "rgb_wrist":
+        assert store.get(key)[4].shape == (6, 8, 3)
+
+
+def test_reads_index_the_other_axes_orthogonally(store_path):
+    store = EpisodeStore.open(store_path)
+    a, full = store.get("rgb_wrist"), np.concatenate(
+        [episode(i, T)["rgb_wrist"] for i, T in enumerate(LENGTHS)])
+    np.testing.assert_array_equal(a[[1, 7], [0, 5]], full[[1, 7]][:, [0, 5]])
+    np.testing.assert_array_equal(a[2:6, 1, [2, 3], 0], full[2:6, 1][:, [2, 3], 0])
+    np.testing.assert_array_equal(a[[8, 0, 3], ..., 1], full[[8, 0, 3], ..., 1])
+    np.testing.assert_array_equal(a[::-3, :, np.arange(8) % 2 == 0], full[::-3][:, :, ::2])
+    assert a[5, 2, 3, 1] == full[5, 2, 3, 1] and a[3:3].shape == (0, 6, 8, 3)
+
+
 # ---------------------------------------------------------------- killed writers
 
 

@@ -56,6 +56,16 @@ chunks, so such a store with an all-zero chunk is refused too. ``verify()`` (``t
 CRC-32 where there is one. Appending to a store without a record first builds one from
 the data on disk (read once).
 
+Every read (``episode``, ``get(key)[...]``, ``verify``) goes through one reader that decodes
+whole chunks and compares each with its recorded CRC-32 before any of its rows is returned,
+so a damaged chunk that still decodes (Blosc copies an incompressible block as is) is
+refused with a DatasetError naming the array, the chunk and its episodes, never returned.
+The CRC is of the decoded rows, not of the file's bytes: the last, partly filled chunk is
+rewritten by each append, and a reader running beside a writer must still check the rows
+it has. The check costs one zlib.crc32 pass over the decoded chunks (GB/s), no second read
+of the files; a chunk's size is checked at open only (a changed file that still decodes
+to the recorded rows is harmless, one that does not fails the CRC).
+
 Atomic commit
 -------------
 A process killed at any moment in ``add_episode`` must leave every finished episode readable
@@ -102,6 +112,7 @@ from __future__ import annotations
 
 import base64
 import copy
+import functools
 import itertools
 import json
 import math
@@ -110,7 +121,7 @@ import re
 import shutil
 import uuid
 import zlib
-from collections.abc import Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
 from typing import Any, NoReturn
 
@@ -348,19 +359,39 @@ def _short(e: BaseException, limit: int = 160) -> str:
     return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
+# reads whole chunk rows [c0, c1) of one array, decoded and checked: (c0, c1) -> rows
+ChunkReader = Callable[[int, int], np.ndarray]
+
+
+def _index_orthogonally(block: np.ndarray, index: tuple) -> np.ndarray:
+    """One index per axis, applied in turn (zarr's orthogonal indexing): an int drops its
+    axis, a slice or a 1-D int/bool array keeps it."""
+    out, axis = block, 0
+    for ix in index:
+        out = out[(slice(None),) * axis + (ix,)]
+        if not isinstance(ix, (int, np.integer)):
+            axis += 1
+    return out
+
+
 class LazyArray:
     """Read-only view of one ``data/<key>`` array, limited to the committed rows.
 
     Indexing reads from disk and returns numpy arrays. Axis 0 accepts an int, a slice (any
-    step) or a 1-D int/bool array. The other axes accept anything zarr accepts. The
-    underlying zarr array (which may hold uncommitted rows) is ``.zarr_array``.
+    step) or a 1-D int/bool array. The other axes accept ints, slices and 1-D index arrays
+    (applied orthogonally). The underlying zarr array (which may hold uncommitted rows) is
+    ``.zarr_array``. Every read decodes whole chunks through the store, which compares each
+    with its recorded CRC-32 before any of it is returned.
     """
 
-    def __init__(self, array: zarr.Array, n_rows: int, key: str, path: str) -> None:
+    def __init__(self, array: zarr.Array, n_rows: int, key: str, path: str,
+                 read_chunks: ChunkReader) -> None:
         self.zarr_array = array
         self.key = key
         self._n = int(n_rows)
         self._path = path
+        self._read_chunks = read_chunks
+        self._rows = _grid_shape(array)[0]
 
     @property
     def shape(self) -> tuple[int, ...]:
@@ -388,17 +419,30 @@ class LazyArray:
         out = self[:]
         return out if dtype is None else out.astype(dtype)
 
-    def _read(self, selection: tuple, orthogonal: bool = False) -> np.ndarray:
-        try:
-            if orthogonal:
-                return np.asarray(self.zarr_array.oindex[selection])
-            return np.asarray(self.zarr_array[selection])
-        except (IndexError, TypeError):
-            raise
-        except Exception as e:  # corrupt chunk, unreadable file, ...
-            raise DatasetError(
-                self._path, f"cannot read data/{self.key}: {type(e).__name__}: {e}"
-            ) from e
+    def _read(self, first: int | slice | np.ndarray, rest: tuple) -> np.ndarray:
+        """``self[(first, *rest)]`` for a normalised axis-0 index (an int in range, a slice
+        with step > 0 and bounds from ``slice.indices``, or an int64 array in range)."""
+        r = self._rows
+        if isinstance(first, slice):
+            c0 = first.start // r
+            c1 = -(-first.stop // r) if first.stop > first.start else c0
+            block = self._read_chunks(c0, c1)
+            local: Any = slice(first.start - c0 * r, first.stop - c0 * r, first.step)
+        elif isinstance(first, int):
+            c0 = first // r
+            block = self._read_chunks(c0, c0 + 1)
+            local = first - c0 * r
+        else:
+            # only the chunks holding the rows asked for, one read per run of neighbours
+            chunks = np.unique(first // r)
+            runs = np.split(chunks, np.flatnonzero(np.diff(chunks) > 1) + 1)
+            parts = [self._read_chunks(int(run[0]), int(run[-1]) + 1) for run in runs if run.size]
+            block = np.concatenate(parts) if parts else self._read_chunks(0, 0)
+            # each chunk but the array's last contributes r rows, and the last comes last
+            local = np.searchsorted(chunks, first // r) * r + first % r
+        out = np.asarray(_index_orthogonally(block, (local, *rest)))
+        # a few rows of a large chunk: do not keep the whole decoded chunk alive
+        return out.copy() if out.base is not None and out.size < block.size else out
 
     def __getitem__(self, index: Any) -> np.ndarray:
         idx = index if isinstance(index, tuple) else (index,)
@@ -419,15 +463,15 @@ class LazyArray:
             i = int(first)
             if not -n <= i < n:
                 raise IndexError(f"row {i} out of range for data/{self.key} with {n} rows")
-            return self._read((i % n, *rest))
+            return self._read(i % n, rest)
         if isinstance(first, slice):
             start, stop, step = first.indices(n)
             if step > 0:
-                return self._read((slice(start, stop, step), *rest))
+                return self._read(slice(start, stop, step), rest)
             rows = range(start, stop, step)
             if len(rows) == 0:
-                return self._read((slice(0, 0), *rest))
-            fwd = self._read((slice(rows[-1], rows[0] + 1, -step), *rest))
+                return self._read(slice(0, 0, 1), rest)
+            fwd = self._read(slice(rows[-1], rows[0] + 1, -step), rest)
             return fwd[::-1]
         sel = np.asarray(first)
         if sel.ndim != 1:
@@ -443,8 +487,8 @@ class LazyArray:
             raise IndexError(f"row index out of range for data/{self.key} with {n} rows")
         sel = np.where(sel < 0, sel + n, sel)
         if sel.size == 0:
-            return self._read((slice(0, 0), *rest))
-        return self._read((sel, *rest), orthogonal=True)
+            return self._read(slice(0, 0, 1), rest)
+        return self._read(sel, rest)
 
 
 class EpisodeStore:
@@ -872,23 +916,67 @@ class EpisodeStore:
             )
         raise DatasetError(self._path, text)
 
-    def _row_chunks(self, key: str) -> Iterator[tuple[int, np.ndarray]]:
+    def _chunk_reader(self, key: str) -> ChunkReader:
+        """The reader of data/<key>'s committed chunks as they stand now (row count and
+        recorded CRC-32s taken now, so later commits do not change what it checks)."""
+        entry = (self._chunk_record or {}).get(key)
+        crc32 = None if entry is None else entry["crc32"]
+        return functools.partial(self._read_chunks, key, self.n_steps, crc32)
+
+    def _read_chunks(
+        self, key: str, n: int, crc32: np.ndarray | None, c0: int, c1: int
+    ) -> np.ndarray:
+        """The committed rows (of ``n``) of chunk rows c0..c1-1 of data/<key>, decoded in
+        one zarr read, each chunk compared with its recorded CRC-32 before it is returned
+        (``crc32`` None: the store has no record). DatasetError names the chunk and its
+        episodes when one cannot be decoded or does not match."""
+        arr = self._arrays[key]
+        r = _grid_shape(arr)[0]
+        lo, hi = c0 * r, min(c1 * r, n)
+        if hi <= lo:
+            return np.zeros((0, *arr.shape[1:]), dtype=arr.dtype)
+        try:
+            block = np.asarray(arr[lo:hi])
+        except Exception as e:  # corrupt chunk, unreadable file, ...
+            self._raise_undecodable(key, arr, lo, hi, e)
+        if crc32 is None:
+            return block
+        for c in range(c0, c1):
+            # the record covers whole rows of C-ordered decoded data (see "Completeness")
+            got, want = zlib.crc32(block[c * r - lo : min((c + 1) * r, n) - lo]), int(crc32[c])
+            if got != want:
+                name = _row_chunk_names(arr, [c])[0]
+                raise DatasetError(
+                    self._path,
+                    "damaged store: "
+                    + self._chunk_problem(
+                        key,
+                        name,
+                        c * r,
+                        min((c + 1) * r, n),
+                        f"does not match its recorded checksum "
+                        f"(crc32 {got:08x}, recorded {want:08x})",
+                    ),
+                )
+        return block
+
+    def _row_chunks(
+        self, key: str, reader: ChunkReader | None = None
+    ) -> Iterator[tuple[int, np.ndarray]]:
         """``(c, committed rows of the c-th chunk row along axis 0)`` for every chunk row,
-        decoded. Reads several chunks at a time; DatasetError names a chunk that fails."""
+        decoded, through ``reader`` (default: unchecked). Reads several chunks at a time."""
         arr = self._arrays[key]
         n = self.n_steps
-        grid = _grid_shape(arr)
-        r = grid[0]
+        r = _grid_shape(arr)[0]
+        read = reader or functools.partial(self._read_chunks, key, n, None)
         row_bytes = np.dtype(arr.dtype).itemsize * math.prod(int(s) for s in arr.shape[1:])
         per_slab = max(1, _VERIFY_SLAB_BYTES // max(1, r * row_bytes))
-        for c0 in range(0, -(-n // r), per_slab):
-            lo, hi = c0 * r, min((c0 + per_slab) * r, n)
-            try:
-                slab = np.asarray(arr[lo:hi])
-            except Exception as e:
-                self._raise_undecodable(key, arr, lo, hi, e)
-            for c in range(c0, c0 + -(-(hi - lo) // r)):
-                yield c, slab[c * r - lo : min((c + 1) * r, n) - lo]
+        n_chunks = -(-n // r)
+        for c0 in range(0, n_chunks, per_slab):
+            c1 = min(c0 + per_slab, n_chunks)
+            slab = read(c0, c1)
+            for c in range(c0, c1):
+                yield c, slab[(c - c0) * r : min((c + 1) * r, n) - c0 * r]
 
     def _raise_undecodable(
         self, key: str, arr: zarr.Array, lo: int, hi: int, err: Exception
@@ -986,36 +1074,14 @@ class EpisodeStore:
         chunk record. Raises DatasetError (one line) at the first problem; returns
         ``{"chunks": N, "arrays": K}``. Reads the whole store: seconds per GiB."""
         self._check_chunks()  # the files may have changed since open
-        record = self._chunk_record or {}
         n_chunks = n_arrays = 0
         for key in self.keys():
             arr = self._arrays[key]
-            entry = record.get(key)
-            dtype = np.dtype(arr.dtype)
             grid = _grid_shape(arr)
             per_row = math.prod(-(-int(s) // g) for s, g in zip(arr.shape[1:], grid[1:]))
-            tail = (0,) * (len(arr.shape) - 1)
-            if entry is None:
+            if key not in (self._chunk_record or {}):
                 self._check_blosc_headers(key, arr)
-            for c, block in self._row_chunks(key):
-                if entry is not None:
-                    got = zlib.crc32(np.ascontiguousarray(block, dtype=dtype))
-                    want = int(entry["crc32"][c])
-                    if got != want:
-                        name = arr.metadata.encode_chunk_key((c, *tail))
-                        r0 = c * grid[0]
-                        raise DatasetError(
-                            self._path,
-                            "damaged store: "
-                            + self._chunk_problem(
-                                key,
-                                name,
-                                r0,
-                                r0 + block.shape[0],
-                                f"does not match its recorded checksum "
-                                f"(crc32 {got:08x}, recorded {want:08x})",
-                            ),
-                        )
+            for _c, _block in self._row_chunks(key, self._chunk_reader(key)):
                 n_chunks += per_row
             n_arrays += 1
         ends = self._ends_array
@@ -1404,7 +1470,7 @@ class EpisodeStore:
 
     def get(self, key: str) -> LazyArray:
         """Lazy view of ``data/<key>`` over the committed rows (nothing read until indexed)."""
-        return LazyArray(self._array(key), self.n_steps, key, self._path)
+        return LazyArray(self._array(key), self.n_steps, key, self._path, self._chunk_reader(key))
 
     def episode_slice(self, i: int) -> slice:
         n = len(self)
@@ -1421,10 +1487,8 @@ class EpisodeStore:
         sl = self.episode_slice(i)
         names = self.keys() if keys is None else list(keys)
         arrays = {k: self._array(k) for k in names}
-        out = {}
-        for k, arr in arrays.items():
-            out[k] = LazyArray(arr, self.n_steps, k, self._path)[sl]
-        return out
+        return {k: LazyArray(arr, self.n_steps, k, self._path, self._chunk_reader(k))[sl]
+                for k, arr in arrays.items()}
 
     def info(self) -> dict[str, Any]:
         """JSON-serialisable summary: path, task, episodes, steps, keys, success rate, seeds."""
