@@ -181,11 +181,9 @@ def test_store_metadata_damage_never_crashes_or_hangs(store_metadata_fuzz):
 
 
 def test_store_metadata_damage_never_changes_the_arrays(store, store_metadata_fuzz):
-    # the silently read cases of metadata damage differ in attrs only (next test)
+    # not even the attrs: they are sealed (next test)
     path, original = store
-    for detail in store_metadata_fuzz["wrong"]:
-        name, how = detail.split(": ", 1)
-        assert name == ".zattrs", detail
+    assert not store_metadata_fuzz["wrong"], "\n".join(store_metadata_fuzz["wrong"])
     # and an edited data/<key>/.zarray never yields other arrays without complaint
     rng = np.random.default_rng(8)
     for zarray in sorted(path.glob("data/*/.zarray")):
@@ -197,11 +195,8 @@ def test_store_metadata_damage_never_changes_the_arrays(store, store_metadata_fu
             assert outcome in ("equal", "refused"), detail
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "EpisodeStore.open (src/tacimag/data/store.py) returns the root .zattrs as they are: "
-    "they carry no checksum, so an edited value (camera, sim_config field names, the "
-    "chunk record's base64) is read as the store's attributes without complaint"))
 def test_store_attrs_damage_is_never_read_silently(store):
+    # the root attributes are sealed (tacimag_attrs_sha256), checked at open
     path, original = store
     zattrs = path / ".zattrs"
     mutated = zattrs.read_bytes().replace(b'"camera": "wrist"', b'"camera": "wrost"')

@@ -22,6 +22,7 @@ from zarr.storage import LocalStore
 
 from tacimag.data import DatasetError, EpisodeStore
 from tacimag.data.info import format_info
+from tacimag.data.store import SCHEMA_VERSION
 
 ATTRS = {"task": "push_cube", "sensor": {"name": "gelsight_mini", "calib": np.eye(2)}}
 
@@ -104,7 +105,8 @@ def test_round_trip_two_episodes(tmp_path):
 
     attrs = store.attrs
     assert attrs["task"] == "push_cube"
-    assert attrs["tacimag_schema"] == 1
+    assert attrs["tacimag_schema"] == SCHEMA_VERSION == 2
+    assert "tacimag_attrs_sha256" not in attrs  # the seal is checked at open, not returned
     assert attrs["sensor"] == {"name": "gelsight_mini", "calib": [[1.0, 0.0], [0.0, 1.0]]}
     assert attrs["seeds"] == [10, 11]
     assert attrs["episode_success"] == [True, False]
@@ -336,7 +338,7 @@ def test_append_continues_and_checks(tmp_path):
     with pytest.raises(DatasetError, match="sensor"):
         EpisodeStore.create(path, {**ATTRS, "sensor": {"name": "digit"}}, mode="append")
     with pytest.raises(DatasetError, match="tacimag_schema"):
-        EpisodeStore.create(path, {**ATTRS, "tacimag_schema": 2}, mode="append")
+        EpisodeStore.create(path, {**ATTRS, "tacimag_schema": SCHEMA_VERSION + 1}, mode="append")
     assert tree_bytes(path) == before
 
     # New attributes are added; nothing existing is touched.
@@ -712,6 +714,78 @@ def test_corrupt_chunk_raises_dataset_error_on_read(tmp_path):
     store.episode(0, keys=["action"])
     with pytest.raises(DatasetError, match="rgb_wrist"):
         store.episode(0)
+
+
+# ---------------------------------------------------------------- sealed attributes
+
+
+def _edit_zattrs(path: Path, edit) -> None:
+    attrs = json.loads((path / ".zattrs").read_text())
+    edit(attrs)
+    (path / ".zattrs").write_text(json.dumps(attrs, indent=2))
+
+
+def _as_schema_1(path: Path) -> None:
+    """What a store written before the seal looks like."""
+
+    def edit(attrs: dict) -> None:
+        del attrs["tacimag_attrs_sha256"], attrs["tacimag_commit"]["ends_crc32"]
+        attrs["tacimag_schema"] = 1
+
+    _edit_zattrs(path, edit)
+
+
+@pytest.mark.parametrize(
+    "edit, what",
+    [
+        (lambda a: a["sensor"].update(name="digit"), "does not match its tacimag_attrs_sha256"),
+        (lambda a: a["seeds"].reverse(), "does not match its tacimag_attrs_sha256"),
+        (lambda a: a.update(tacimag_schema=1), "does not match its tacimag_attrs_sha256"),
+        (lambda a: a.pop("tacimag_attrs_sha256"), "have no tacimag_attrs_sha256"),
+        (lambda a: a.update(tacimag_attrs_sha256="0" * 64), "does not match"),
+    ],
+    ids=["value", "seeds", "schema", "no-seal", "seal"],
+)
+def test_edited_root_attributes_are_refused_at_open(tmp_path, edit, what):
+    path = tmp_path / "s.zarr"
+    write_store(path, [small_episode(0, 3), small_episode(1, 2)])
+    _edit_zattrs(path, edit)
+    for read in (EpisodeStore.open, EpisodeStore.repair,
+                 lambda p: EpisodeStore.create(p, ATTRS, mode="append")):
+        with pytest.raises(DatasetError) as err:
+            read(path)
+        msg = str(err.value)
+        assert "\n" not in msg and "damaged store: the root attributes" in msg and what in msg
+
+
+def test_changed_episode_end_is_refused_at_open(tmp_path):
+    path = tmp_path / "s.zarr"
+    write_store(path, [small_episode(0, 3), small_episode(1, 2), small_episode(2, 4)])
+    chunk = path / "meta" / "episode_ends" / "0"
+    ends = np.frombuffer(chunk.read_bytes(), "<i8").copy()
+    ends[0] = 2  # still increasing, the last end unchanged: only the checksum tells
+    chunk.write_bytes(ends.tobytes())
+    with pytest.raises(DatasetError, match=r"meta/episode_ends \(episodes 0-2\) does not match"):
+        EpisodeStore.open(path)
+
+
+def test_schema_1_stores_open_unchecked_and_are_sealed_by_the_next_write(tmp_path):
+    path = tmp_path / "s.zarr"
+    eps = [small_episode(0, 3), small_episode(1, 2)]
+    write_store(path, eps)
+    _as_schema_1(path)
+    store = EpisodeStore.open(path)
+    assert store.attrs["tacimag_schema"] == 1 and len(store) == 2
+    assert_episode_equal(store.episode(1), eps[1])
+    store.verify()  # the chunk record is still checked
+    # an append rewrites the attributes as this schema, sealed
+    EpisodeStore.create(path, ATTRS, mode="append").add_episode(small_episode(2, 4), {"seed": 2})
+    attrs = json.loads((path / ".zattrs").read_text())
+    assert attrs["tacimag_schema"] == SCHEMA_VERSION and "tacimag_attrs_sha256" in attrs
+    assert "ends_crc32" in attrs["tacimag_commit"]
+    store = EpisodeStore.open(path)
+    assert len(store) == 3 and store.verify()["arrays"] == 4
+    assert_episode_equal(store.episode(0), eps[0])
 
 
 # ---------------------------------------------------------------- determinism

@@ -49,10 +49,12 @@ def tree_bytes(path: Path) -> dict[str, bytes]:
 
 
 def strip_record(path: Path) -> None:
-    """Make the store look like one written before chunk records existed."""
+    """Make the store look like one written before chunk records existed (schema 1: no
+    seal of the attributes, no checksum of episode_ends)."""
     attrs = json.loads((path / ".zattrs").read_text())
-    del attrs["tacimag_chunks"]
-    (path / ".zattrs").write_text(json.dumps(attrs))
+    del attrs["tacimag_chunks"], attrs["tacimag_attrs_sha256"]
+    del attrs["tacimag_commit"]["ends_crc32"]
+    (path / ".zattrs").write_text(json.dumps({**attrs, "tacimag_schema": 1}))
 
 
 def truncate(p: Path) -> None:

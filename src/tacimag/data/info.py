@@ -31,7 +31,9 @@ def format_info(info: dict[str, Any]) -> str:
     row("path", info.get("path", "?"))
     row("task", info.get("task") or "(none recorded)")
     if info.get("is_tacimag"):
-        row("format", f"tacimag store, schema {info.get('schema')}")
+        schema = info.get("schema")
+        unsealed = " (written before schema 2: root attributes not sealed)" if schema == 1 else ""
+        row("format", f"tacimag store, schema {schema}{unsealed}")
     else:
         row("format", "replay buffer without tacimag attributes")
     row("episodes", info.get("episodes", 0))

@@ -24,11 +24,22 @@ Root attributes (``store.attrs``)
 * the free dict passed to ``EpisodeStore.create`` (``task`` is required, a str; ``sensor``,
   etc. are up to the writer; values must be JSON-serialisable, numpy values are converted);
 * ``tacimag_schema``: int, ``SCHEMA_VERSION``;
-* ``tacimag_commit``: ``{"episodes": n, "steps": N}``, the commit record (see below);
+* ``tacimag_commit``: ``{"episodes": n, "steps": N, "ends_crc32": C}``, the commit record
+  (see below); C is the CRC-32 of ``episode_ends[:n]`` as stored (little-endian int64),
+  checked at open;
 * ``episodes_meta``: one dict per committed episode, the ``meta`` given to ``add_episode``;
 * ``seeds`` and ``episode_success``: one entry per committed episode, copied from
   ``meta["seed"]`` and ``meta["success"]`` (``None`` where an episode did not give one);
-* ``tacimag_chunks``: the chunk record (see "Completeness" below).
+* ``tacimag_chunks``: the chunk record (see "Completeness" below);
+* ``tacimag_attrs_sha256``: the seal, the sha256 of the canonical JSON of all the other
+  root attributes (``tacimag.checksum``). ``open`` refuses a store whose attributes do not
+  match it, so an edited value (a camera name, a seed, the chunk record) is never read.
+  It is not part of ``store.attrs``.
+
+Schema 1 stores (written before the seal and ``ends_crc32``) open unchecked on those two
+points, silently: their chunk record is still checked. The first write to one (``create(...,
+mode="append")``) rewrites its attributes as schema 2, sealed. A schema 2 store without a
+seal is refused, so damage cannot pass it off as an old store.
 
 Completeness
 ------------
@@ -130,9 +141,13 @@ import numpy as np
 import zarr
 from zarr.storage import LocalStore
 
+from tacimag.checksum import seal_problem, sealed
+
 __all__ = ["DatasetError", "EpisodeStore", "LazyArray", "KNOWN_KEYS", "SCHEMA_VERSION"]
 
-SCHEMA_VERSION = 1
+# 2: the root attributes are sealed (``tacimag_attrs_sha256``) and the commit record holds
+# the CRC-32 of meta/episode_ends. Schema 1 stores (written before) are read unchecked.
+SCHEMA_VERSION = 2
 
 # Attribute names that the store manages itself; a writer's attrs may not set them
 # (``tacimag_schema`` may be given if it equals SCHEMA_VERSION).
@@ -142,6 +157,7 @@ _EPISODES_META_ATTR = "episodes_meta"
 _SEEDS_ATTR = "seeds"
 _SUCCESS_ATTR = "episode_success"
 _CHUNKS_ATTR = "tacimag_chunks"
+_ATTRS_SHA_ATTR = "tacimag_attrs_sha256"
 _MANAGED_ATTRS = (
     _SCHEMA_ATTR,
     _COMMIT_ATTR,
@@ -149,6 +165,7 @@ _MANAGED_ATTRS = (
     _SEEDS_ATTR,
     _SUCCESS_ATTR,
     _CHUNKS_ATTR,
+    _ATTRS_SHA_ATTR,
 )
 _CHUNKS_VERSION = 1
 # verify() reads this many bytes of decoded data at a time (a whole number of chunks)
@@ -233,6 +250,17 @@ def _to_json(value: Any, what: str, path: str) -> Any:
 
 def _json_equal(a: Any, b: Any) -> bool:
     return json.dumps(a, sort_keys=True) == json.dumps(b, sort_keys=True)
+
+
+def _as_written(attrs: Mapping[str, Any]) -> dict[str, Any]:
+    """Root attributes as this tacimag writes them: its schema (a store written by an older
+    one is upgraded by its first write) and, over everything else, the seal."""
+    return sealed({**copy.deepcopy(dict(attrs)), _SCHEMA_ATTR: SCHEMA_VERSION}, _ATTRS_SHA_ATTR)
+
+
+def _ends_crc32(ends: np.ndarray) -> int:
+    """CRC-32 of episode ends as meta/episode_ends stores them (little-endian int64)."""
+    return zlib.crc32(np.ascontiguousarray(ends, dtype="<i8"))
 
 
 def _read_root_attrs_file(path: Path) -> dict | None:
@@ -590,7 +618,7 @@ class EpisodeStore:
         full_attrs = {
             **user_attrs,
             _SCHEMA_ATTR: SCHEMA_VERSION,
-            _COMMIT_ATTR: {"episodes": 0, "steps": 0},
+            _COMMIT_ATTR: {"episodes": 0, "steps": 0, "ends_crc32": _ends_crc32(np.zeros(0))},
             _EPISODES_META_ATTR: [],
             _SEEDS_ATTR: [],
             _SUCCESS_ATTR: [],
@@ -598,7 +626,9 @@ class EpisodeStore:
         }
         # The root attributes go first: a store cut short while being created is still
         # recognisable as tacimag's, so "overwrite" and "append" can deal with it.
-        root = zarr.open_group(store=LocalStore(p), mode="w-", zarr_format=2, attributes=full_attrs)
+        root = zarr.open_group(
+            store=LocalStore(p), mode="w-", zarr_format=2, attributes=_as_written(full_attrs)
+        )
         store = cls(spath, root, writable=True)
         store._attrs = copy.deepcopy(full_attrs)
         store._is_tacimag = True
@@ -674,6 +704,14 @@ class EpisodeStore:
         creation (meta/data missing while no episode is committed)."""
         path = self._path
         self._attrs = copy.deepcopy(dict(self._root.attrs))
+        # A seal is checked wherever one is found (whatever else the damage hit); schema 2
+        # requires one. Schema 1 stores, written before seals, are read as they are.
+        has_seal = _ATTRS_SHA_ATTR in self._attrs
+        if has_seal:
+            problem = seal_problem(self._attrs, _ATTRS_SHA_ATTR)
+            if problem:
+                raise DatasetError(path, f"damaged store: the root attributes {problem}")
+            del self._attrs[_ATTRS_SHA_ATTR]
         self._is_tacimag = _SCHEMA_ATTR in self._attrs
         commit = None
         if self._is_tacimag:
@@ -683,6 +721,12 @@ class EpisodeStore:
                     path,
                     f"unsupported tacimag_schema {schema!r} (this tacimag reads {SCHEMA_VERSION})",
                 )
+            if schema >= 2 and not has_seal:
+                raise DatasetError(
+                    path,
+                    f"damaged store: the root attributes have no {_ATTRS_SHA_ATTR} "
+                    f"(schema {schema} stores are sealed)",
+                )
             commit = self._attrs.get(_COMMIT_ATTR)
             if not (
                 isinstance(commit, dict)
@@ -690,6 +734,8 @@ class EpisodeStore:
                 and isinstance(commit.get("steps"), int)
                 and commit["episodes"] >= 0
                 and commit["steps"] >= 0
+                and isinstance(commit.get("ends_crc32", 0), int)
+                and (schema < 2 or "ends_crc32" in commit)
             ):
                 raise DatasetError(path, f"corrupt {_COMMIT_ATTR} attribute: {commit!r}")
             n_meta = len(self._attrs.get(_EPISODES_META_ATTR) or [])
@@ -739,6 +785,13 @@ class EpisodeStore:
                     f"meta/episode_ends has {raw_ends.shape[0]} entries for {n} committed episodes",
                 )
             ends = raw_ends[:n].copy()
+            if "ends_crc32" in commit and _ends_crc32(ends) != commit["ends_crc32"]:
+                raise DatasetError(
+                    path,
+                    f"damaged store: meta/episode_ends (episodes 0-{n - 1}) does not match its "
+                    f"recorded checksum (crc32 {_ends_crc32(ends):08x}, recorded "
+                    f"{commit['ends_crc32']:08x})",
+                )
             if n and int(ends[-1]) != commit["steps"]:
                 raise DatasetError(
                     path,
@@ -1137,9 +1190,13 @@ class EpisodeStore:
                 )
         new = {k: v for k, v in user_attrs.items() if k not in self._attrs}
         if new:
-            merged = {**self._attrs, **new}
-            self._root.attrs.put(copy.deepcopy(merged))
-            self._attrs = merged
+            self._put_attrs({**self._attrs, **new})
+
+    def _put_attrs(self, attrs: dict[str, Any]) -> None:
+        """Write the root attributes, sealed: one atomic file replace."""
+        written = _as_written(attrs)
+        self._root.attrs.put(written)
+        self._attrs = {k: v for k, v in copy.deepcopy(written).items() if k != _ATTRS_SHA_ATTR}
 
     def _ensure_layout(self) -> None:
         if self._meta_group is None:
@@ -1393,7 +1450,12 @@ class EpisodeStore:
         chunks: dict[str, dict[str, Any]] | None = None,
     ) -> None:
         attrs = copy.deepcopy(self._attrs)
-        attrs[_COMMIT_ATTR] = {"episodes": self._n_episodes + 1, "steps": new_steps}
+        ends = np.append(self._ends, np.int64(new_steps))
+        attrs[_COMMIT_ATTR] = {
+            "episodes": self._n_episodes + 1,
+            "steps": new_steps,
+            "ends_crc32": _ends_crc32(ends),
+        }
         if chunks is not None:
             attrs[_CHUNKS_ATTR] = {
                 "version": _CHUNKS_VERSION,
@@ -1409,11 +1471,10 @@ class EpisodeStore:
         attrs[_EPISODES_META_ATTR] = [*attrs.get(_EPISODES_META_ATTR, []), meta_json]
         attrs[_SEEDS_ATTR] = [*attrs.get(_SEEDS_ATTR, []), meta_json.get("seed")]
         attrs[_SUCCESS_ATTR] = [*attrs.get(_SUCCESS_ATTR, []), meta_json.get("success")]
-        self._root.attrs.put(copy.deepcopy(attrs))  # one atomic file replace: the commit
-        self._attrs = attrs
+        self._put_attrs(attrs)  # the commit
         if chunks is not None:
             self._chunk_record = chunks
-        self._ends = np.append(self._ends, np.int64(new_steps))
+        self._ends = ends
         self._n_episodes += 1
 
     # ------------------------------------------------------------------ reading
