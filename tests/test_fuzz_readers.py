@@ -286,12 +286,8 @@ def test_model_config_structure_damage_is_refused(model_folder):
         assert outcome == "refused", detail
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "load_pretrained (src/tacimag/imagination/pretrained.py) takes config.json's "
-    "numbers as they are: the normalisation ranges of spec (state_min, state_max, "
-    "tactile_scale) carry no checksum, so an edited digit loads a model that "
-    "normalises with another range, silently"))
 def test_model_config_digit_edit_is_never_loaded_silently(model_folder):
+    # config.json is sealed (json_sha256), checked by load_pretrained
     folder, original = model_folder
     path = folder / "config.json"
     meta = json.loads(path.read_text())
@@ -334,12 +330,8 @@ def test_model_header_damage_is_refused_or_harmless(model_folder):
         assert outcome in ("equal", "refused"), detail
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "load_pretrained / read_tensors (src/tacimag/imagination/pretrained.py, "
-    "src/tacimag/models/checkpoint.py) have no checksum of the weights: a byte "
-    "flipped in the tensor data of model.safetensors loads a model with a "
-    "different weight, silently"))
 def test_model_weights_flip_is_never_loaded_silently(model_folder):
+    # the safetensors header records the sha256 of the tensors, checked by read_tensors
     folder, original = model_folder
     path = folder / "model.safetensors"
     data = bytearray(path.read_bytes())
@@ -347,6 +339,26 @@ def test_model_weights_flip_is_never_loaded_silently(model_folder):
     outcome, detail = load_case(folder, original, path, bytes(data),
                                 "flip a byte in the tensor data")
     assert outcome in ("equal", "refused"), detail
+
+
+def test_model_checksum_records_damage_is_refused(model_folder):
+    # neither record can be damaged into "an old file without one"
+    folder, original = model_folder
+    weights, config = folder / "model.safetensors", folder / "config.json"
+    header_end = 8 + int.from_bytes(weights.read_bytes()[:8], "little")
+    header = weights.read_bytes()[:header_end]
+    recorded = json.loads(header[8:])["__metadata__"]["tacimag_sha256"].encode()
+    cases = [(weights, b"__metadata__", b"__metadatb__"),
+             (weights, b"tacimag_sha256", b"tacimag_sha257"),
+             (weights, recorded, recorded[:-1] + (b"0" if recorded[-1:] != b"0" else b"1")),
+             (config, b'"json_sha256"', b'"json_sha257"'),
+             (config, b'"format_version": 2', b'"format_version": 1')]
+    for path, old, new in cases:
+        data = path.read_bytes()
+        assert data.count(old) == 1, old
+        outcome, detail = load_case(folder, original, path, data.replace(old, new),
+                                    f"{path.name}: {old!r} -> {new!r}")
+        assert outcome == "refused", detail
 
 
 # --- eval.json through read_study -------------------------------------------

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 import torch
 
+from tacimag.checksum import sealed
 from tacimag.cli import main
 from tacimag.data import EpisodeStore
 from tacimag.imagination.config import ImaginationConfig
@@ -111,6 +112,15 @@ def test_training_resumes_after_a_kill_exactly(data, tmp_path):
     train_imagination(data, str(part), config, progress=False)
     # simulate a kill after step 10: drop the later checkpoint and the export
     shutil.rmtree(part / "checkpoints" / "step_00000020")
+    # a damaged training state is refused, not resumed from
+    damaged = tmp_path / "damaged"
+    shutil.copytree(part, damaged)
+    state = damaged / "checkpoints" / "step_00000010" / "state.safetensors"
+    flipped = bytearray(state.read_bytes())
+    flipped[-3] ^= 0x08
+    state.write_bytes(bytes(flipped))
+    with pytest.raises(CheckpointError, match="state.safetensors: the tensors do not match"):
+        train_imagination(data, str(damaged), config, progress=False)
     train_imagination(data, str(part), config, progress=False)
     a = load_pretrained(full).state_dict()
     b = load_pretrained(part).state_dict()
@@ -153,6 +163,9 @@ def test_mismatched_and_broken_checkpoints_are_refused(trained, tmp_path):
     cfg = json.loads((reshaped / "config.json").read_text())
     cfg["config"]["block_channels"] = [8, 16]
     (reshaped / "config.json").write_text(json.dumps(cfg))
+    with pytest.raises(CheckpointError, match="config.json: does not match its json_sha256"):
+        load_pretrained(reshaped)
+    (reshaped / "config.json").write_text(json.dumps(sealed(cfg)))  # an edit, resealed
     with pytest.raises(CheckpointError, match="shape"):
         load_pretrained(reshaped)
     foreign = tmp_path / "foreign"
@@ -160,6 +173,25 @@ def test_mismatched_and_broken_checkpoints_are_refused(trained, tmp_path):
     (foreign / "config.json").write_text(json.dumps({"kind": "something-else"}))
     with pytest.raises(CheckpointError, match="not a tacimag imagination model"):
         load_pretrained(foreign)
+
+
+def test_folders_written_before_checksums_still_load(trained, tmp_path):
+    # format version 1: config.json without a seal, weights without header metadata
+    from safetensors.torch import load_file, save_file
+
+    old = tmp_path / "old"
+    shutil.copytree(trained["tacff"], old)
+    cfg = json.loads((old / "config.json").read_text())
+    assert cfg.pop("json_sha256") and cfg["format_version"] == 2
+    (old / "config.json").write_text(json.dumps({**cfg, "format_version": 1}, indent=2))
+    weights = old / "model.safetensors"
+    save_file(load_file(str(weights)), str(weights))
+    a, b = load_pretrained(trained["tacff"]).state_dict(), load_pretrained(old).state_dict()
+    assert set(a) == set(b) and all(torch.equal(a[k], b[k]) for k in a)
+    # a version 2 folder must be sealed
+    (old / "config.json").write_text(json.dumps(cfg, indent=2))
+    with pytest.raises(CheckpointError, match="config.json: has no json_sha256"):
+        load_pretrained(old)
 
 
 def test_cli_eval_refuses_a_dataset_of_other_shapes(trained, tmp_path, capsys):

@@ -5,11 +5,12 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
+from tacimag.checksum import sealed
 from tacimag.data.collect import collect
 from tacimag.evaluation.rollout import rollout, wilson_interval
 from tacimag.imagination.config import ImaginationConfig
 from tacimag.imagination.train import train_imagination
-from tacimag.models.checkpoint import CheckpointError
+from tacimag.models.checkpoint import CheckpointError, read_tensors
 from tacimag.policy.config import TACTILE_CONFIGS, PolicyConfig
 from tacimag.policy.deploy import PolicyRunner
 from tacimag.policy.pretrained import file_sha256, load_policy
@@ -195,7 +196,7 @@ def test_checkpoint_round_trip_gives_the_same_actions(runs, tmp_path):
 
     cfg = json.loads((copy / "config.json").read_text())
     cfg["run_dir"] = str(copy)
-    (copy / "config.json").write_text(json.dumps(cfg))
+    (copy / "config.json").write_text(json.dumps(sealed(cfg)))
     env = make("pih")
     obs, _ = env.reset(seed=3)
     a = PolicyRunner.load(runs["ff_real"], seed=1).act(obs)
@@ -228,6 +229,30 @@ def test_mismatched_checkpoints_are_refused(world, runs, tmp_path):
     tensors[name] = tensors[name] + 1.0
     save_file(tensors, str(weights))
     with pytest.raises(CheckpointError, match="changed"):
+        load_policy(run)
+
+
+def test_damaged_policy_weights_and_config_are_refused(runs, tmp_path):
+    import json
+    import shutil
+
+    run = tmp_path / "run"
+    shutil.copytree(runs["ff_real"], run)
+    for weights in [run / "policy.safetensors", *sorted(run.glob("checkpoints/*/*.safetensors"))]:
+        original = weights.read_bytes()
+        flipped = bytearray(original)
+        flipped[-5] ^= 0x01
+        weights.write_bytes(bytes(flipped))
+        with pytest.raises(CheckpointError, match="the tensors do not match their recorded"):
+            if weights.name == "policy.safetensors":
+                load_policy(run, weights)
+            else:  # the training state, read when a run resumes
+                read_tensors(weights)
+        weights.write_bytes(original)
+    cfg = json.loads((run / "config.json").read_text())
+    cfg["spec"]["action_min"][0] -= 0.5
+    (run / "config.json").write_text(json.dumps(cfg))
+    with pytest.raises(CheckpointError, match="config.json: does not match its json_sha256"):
         load_policy(run)
 
 

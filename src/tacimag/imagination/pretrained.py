@@ -3,7 +3,10 @@
 The folder a training run writes (``--out``) is the model: ``config.json``
 holds the configuration, the dataset spec (keys, shapes, normalisation) and
 where the data came from; ``model.safetensors`` holds the EMA weights used for
-inference. Nothing is unpickled.
+inference. Nothing is unpickled. ``config.json`` is sealed with the sha256 of its
+canonical JSON and the weights file records the sha256 of its tensors; loading checks
+both (``tacimag.models.checkpoint``), so an edited normalisation range or a flipped bit
+in a weight is refused, never loaded.
 """
 
 from __future__ import annotations
@@ -19,12 +22,12 @@ from tacimag.models.checkpoint import (
     load_module_state,
     read_folder_config,
     read_tensors,
-    write_json,
+    write_folder_config,
     write_tensors,
 )
 
 KIND = "tacimag.imagination"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: config.json sealed (version 1 folders load unchecked)
 
 
 def check_model_folder(path: str | Path, label: str = "") -> None:
@@ -43,9 +46,9 @@ def check_model_folder(path: str | Path, label: str = "") -> None:
 def save_pretrained(model: TactileImagination, folder: str | Path, extra: dict) -> None:
     folder = Path(folder)
     write_tensors(dict(model.state_dict()), folder / "model.safetensors")
-    write_json({"kind": KIND, "format_version": FORMAT_VERSION,
-                "config": model.config.to_dict(), "spec": model.spec.to_dict(), **extra},
-               folder / "config.json")
+    write_folder_config({"kind": KIND, "format_version": FORMAT_VERSION,
+                         "config": model.config.to_dict(), "spec": model.spec.to_dict(),
+                         **extra}, folder / "config.json")
 
 
 def read_model_config(folder: str | Path) -> dict:

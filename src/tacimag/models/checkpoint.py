@@ -2,10 +2,20 @@
 
 Nothing is ever unpickled. Files are written to a temporary name and moved into
 place, so a killed process leaves either the old file or the new one.
+
+Integrity. Every safetensors file written here records, in its header's metadata
+(``tacimag_sha256``), the sha256 of its tensors (names, dtypes, shapes and bytes, by
+name), and ``read_tensors`` refuses a file whose tensors do not match it: a flipped bit in
+the weights never loads. Files without any header metadata were written before this
+record existed and load unchecked (a damaged header that loses the record does not parse,
+so it cannot pass for one). A model folder's ``config.json`` (format version 2) is sealed
+with the sha256 of its canonical JSON (``json_sha256``, see ``tacimag.checksum``), which
+``read_folder_config`` checks; version 1 folders, written before the seal, load unchecked.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import shutil
@@ -14,13 +24,16 @@ from pathlib import Path
 from typing import Any
 
 import torch
-from safetensors import SafetensorError
-from safetensors.torch import load_file, save_file
+from safetensors import SafetensorError, safe_open
+from safetensors.torch import save_file
 
+from tacimag.checksum import JSON_SEAL, seal_problem, sealed
 from tacimag.models.errors import CheckpointError
 
-__all__ = ["CheckpointError", "read_json", "write_json", "read_folder_config", "config_from_dict",
-           "read_tensors", "write_tensors", "load_module_state", "optimizer_tensors",
+__all__ = ["CheckpointError", "read_json", "write_json", "read_folder_config",
+           "write_folder_config", "config_from_dict",
+           "read_tensors", "write_tensors", "tensors_sha256", "load_module_state",
+           "optimizer_tensors",
            "load_optimizer", "save_training_state", "latest_training_state"]
 
 
@@ -43,10 +56,17 @@ def read_json(path: str | Path) -> dict:
         raise CheckpointError(f"{path}: not valid JSON ({exc})") from None
 
 
+def write_folder_config(meta: dict, path: str | Path) -> None:
+    """A model folder's ``config.json``, sealed (see the module docstring)."""
+    write_json(sealed(meta), path)
+
+
 def read_folder_config(folder: str | Path, kind: str, version: int, what: str) -> dict:
     """``folder/config.json`` of a saved ``kind`` (e.g. ``tacimag.policy``), checked.
 
-    ``what`` names the thing in error messages ("imagination model", ...).
+    Format versions 1 to ``version`` are read; from version 2 on the file must be sealed
+    and match its seal. The seal is not part of the returned dict. ``what`` names the thing
+    in error messages ("imagination model", ...).
     """
     folder = Path(folder)
     if not folder.exists():
@@ -56,9 +76,14 @@ def read_folder_config(folder: str | Path, kind: str, version: int, what: str) -
     meta = read_json(folder / "config.json")
     if meta.get("kind") != kind:
         raise CheckpointError(f"{folder}: not a tacimag {what} (kind={meta.get('kind')!r})")
-    if meta.get("format_version") != version:
-        raise CheckpointError(f"{folder}: unsupported format version {meta.get('format_version')}")
-    return meta
+    found = meta.get("format_version")
+    if not isinstance(found, int) or isinstance(found, bool) or not 1 <= found <= version:
+        raise CheckpointError(f"{folder}: unsupported format version {found}")
+    if found >= 2 or JSON_SEAL in meta:
+        problem = seal_problem(meta)
+        if problem:
+            raise CheckpointError(f"{folder / 'config.json'}: {problem}")
+    return {k: v for k, v in meta.items() if k != JSON_SEAL}
 
 
 def config_from_dict(cls, data: dict, tuple_fields: tuple[str, ...]):
@@ -78,24 +103,51 @@ def config_from_dict(cls, data: dict, tuple_fields: tuple[str, ...]):
     return cls(**values)
 
 
+# the safetensors header's metadata key for the checksum of the tensors
+TENSORS_SHA = "tacimag_sha256"
+
+
+def tensors_sha256(tensors: dict[str, torch.Tensor]) -> str:
+    """sha256 over every tensor's name, dtype, shape and bytes, in name order."""
+    digest = hashlib.sha256()
+    for name in sorted(tensors):
+        t = tensors[name].detach().contiguous().cpu()
+        digest.update(f"{name}\0{t.dtype}\0{tuple(t.shape)}\0".encode())
+        digest.update(t.reshape(-1).view(torch.uint8).numpy())
+    return digest.hexdigest()
+
+
 def write_tensors(tensors: dict[str, torch.Tensor], path: str | Path) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     os.close(fd)
-    save_file({k: v.detach().contiguous().cpu() for k, v in tensors.items()}, tmp)
+    flat = {k: v.detach().contiguous().cpu() for k, v in tensors.items()}
+    save_file(flat, tmp, metadata={TENSORS_SHA: tensors_sha256(flat)})
     os.replace(tmp, path)
 
 
 def read_tensors(path: str | Path) -> dict[str, torch.Tensor]:
+    """The tensors of a safetensors file, checked against their recorded sha256."""
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"{path}: no such file")
     try:
-        return load_file(str(path))
+        with safe_open(str(path), framework="pt") as f:
+            metadata = f.metadata()
+            tensors = {name: f.get_tensor(name) for name in f.keys()}
     except (SafetensorError, OSError, ValueError) as exc:
         raise CheckpointError(f"{path}: unreadable safetensors file (truncated or corrupt?): "
                               f"{exc}") from None
+    if metadata is None:
+        return tensors  # written before the checksum was recorded: nothing to check
+    recorded = metadata.get(TENSORS_SHA)
+    if recorded is None:
+        raise CheckpointError(f"{path}: no {TENSORS_SHA} in its header metadata (damaged?)")
+    if tensors_sha256(tensors) != recorded:
+        raise CheckpointError(f"{path}: the tensors do not match their recorded {TENSORS_SHA} "
+                              "(damaged or edited)")
+    return tensors
 
 
 def load_module_state(module: torch.nn.Module, tensors: dict[str, torch.Tensor], prefix: str,

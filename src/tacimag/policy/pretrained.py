@@ -6,6 +6,8 @@ with and that model's weights hash, the data) and, per kept checkpoint,
 ``checkpoints/step_<N>/policy.safetensors`` (EMA weights); the newest is also
 ``policy.safetensors`` at the top. Loading an ``*_imag`` policy loads its
 imagination model and refuses one whose weights changed since training.
+``config.json`` is sealed and every weights file records the sha256 of its tensors,
+both checked at load (``tacimag.models.checkpoint``).
 """
 
 from __future__ import annotations
@@ -19,7 +21,7 @@ from tacimag.models.checkpoint import (
     load_module_state,
     read_folder_config,
     read_tensors,
-    write_json,
+    write_folder_config,
     write_tensors,
 )
 from tacimag.policy.config import PolicyConfig
@@ -27,7 +29,7 @@ from tacimag.policy.model import DiffusionPolicy, PolicySpec
 from tacimag.policy.tactile import ImaginedTactile, RealTactile, TactileSource
 
 KIND = "tacimag.policy"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: config.json sealed (version 1 folders load unchecked)
 
 
 def file_sha256(path: str | Path) -> str:
@@ -51,9 +53,9 @@ def make_tactile_source(config: PolicyConfig, imagination: str | None) -> Tactil
 
 def save_policy(policy: DiffusionPolicy, folder: Path, step: int, extra: dict) -> None:
     write_tensors(dict(policy.state_dict()), folder / "policy.safetensors")
-    write_json({"kind": KIND, "format_version": FORMAT_VERSION, "step": step,
-                "config": policy.config.to_dict(), "spec": policy.spec.to_dict(), **extra},
-               Path(extra["run_dir"]) / "config.json")
+    write_folder_config({"kind": KIND, "format_version": FORMAT_VERSION, "step": step,
+                         "config": policy.config.to_dict(), "spec": policy.spec.to_dict(),
+                         **extra}, Path(extra["run_dir"]) / "config.json")
 
 
 def read_policy_config(run_dir: str | Path) -> dict:
