@@ -21,10 +21,12 @@ import numpy as np
 import pytest
 import torch
 
+from tacimag.checksum import sealed
 from tacimag.data import EpisodeStore
 from tacimag.data.collect import collect
 from tacimag.data.store import DatasetError
 from tacimag.evaluation.report import read_study
+from tacimag.evaluation.rollout import wilson_interval
 from tacimag.imagination.config import ImaginationConfig
 from tacimag.imagination.pretrained import load_pretrained
 from tacimag.imagination.train import train_imagination
@@ -368,7 +370,7 @@ EVAL = {
     "run": "/runs/pih/ff_imag/seed0", "task": "pih", "tactile": "ff_imag",
     "checkpoints": ["step_000300", "step_000400"], "inits": 3,
     "init_seeds": [100000, 100001, 100002], "n_rollouts": 6, "successes": 4,
-    "success_rate": 0.6666666666666666, "wilson95": [0.3, 0.9032],
+    "success_rate": 0.6666666666666666, "wilson95": list(wilson_interval(4, 6)),
     "per_checkpoint": {"step_000300": 0.6666666666666666, "step_000400": 0.6666666666666666},
     "milestones": {}, "per_checkpoint_milestones": {"step_000300": {}, "step_000400": {}},
     "rollouts": [{"init_seed": 100000 + i % 3, "success": i % 3 != 2, "steps": 40 + i,
@@ -415,21 +417,40 @@ def test_truncated_eval_json_is_refused(study):
         assert outcome == "refused", detail
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "read_study / _seed_result (src/tacimag/evaluation/report.py) take eval.json's "
-    "numbers as they are: eval.json carries no checksum and its success_rate is not "
-    "checked against successes / n_rollouts, so a flipped digit changes the reported "
-    "success rate silently (and a misspelt key, e.g. checkpoints or duration_s, drops "
-    "that field without a warning)"))
 def test_eval_json_digit_flip_is_never_read_silently(study):
+    # read_study checks success_rate against successes / n_rollouts (and every other
+    # number that follows from the rollouts) and refuses unknown or missing keys
     root, original = study
     path = root / "pih" / "ff_imag" / "seed0" / "eval.json"
     text = path.read_text()
     i = text.index('"success_rate": 0.6') + len('"success_rate": 0.')
-    mutated = (text[:i] + "9" + text[i + 1:]).encode()
-    outcome, detail = run_case(lambda: read_cell(root), lambda value: value == original,
-                               path, mutated, "success_rate 0.66... -> 0.96...")
-    assert outcome in ("equal", "refused"), detail
+    cases = [(text[:i] + "9" + text[i + 1:], "success_rate 0.66... -> 0.96...")]
+    for key in ("checkpoints", "duration_s"):
+        cases.append((text.replace(f'"{key}"', f'"{key[:-1]}z"', 1), f"key {key} misspelt"))
+    for mutated, what in cases:
+        outcome, detail = run_case(lambda: read_cell(root), lambda value: value == original,
+                                   path, mutated.encode(), what)
+        assert outcome in ("equal", "refused"), detail
+
+
+def test_sealed_eval_json_damage_is_never_read_silently(tmp_path):
+    # as tacimag evaluate writes it now: sealed, so no edited number reads either
+    root = tmp_path / "study"
+    write_json({"tasks": ["pih"], "tactile": ["ff_imag"], "seeds": [0]}, root / "study.json")
+    path = root / "pih" / "ff_imag" / "seed0" / "eval.json"
+    write_json(sealed(EVAL), path)
+    original = read_cell(root)
+    # duration_s follows from nothing else in the file: only the seal tells
+    text = path.read_text()
+    assert text.count('"duration_s": 12.5') == 1
+    outcome, detail = run_case(lambda: read_cell(root), lambda value: value == original, path,
+                               text.replace('"duration_s": 12.5', '"duration_s": 13.5').encode(),
+                               "duration_s 12.5 -> 13.5")
+    assert outcome == "refused", detail
+    result = fuzz([path], root, lambda: read_cell(root), lambda value: value == original,
+                  n_cases=60, seed=9)
+    assert_no_crash_or_hang(result)
+    assert not result["wrong"], "\n".join(result["wrong"])
 
 
 def test_fuzzing_restores_the_files(store, model_folder, study):

@@ -11,9 +11,15 @@ import imageio.v3 as iio
 import numpy as np
 import pytest
 
+from tacimag.checksum import sealed
 from tacimag.data import EpisodeStore
 from tacimag.evaluation.fidelity import evaluate_imagination
-from tacimag.evaluation.report import format_report_summary, shrink_video, write_report
+from tacimag.evaluation.report import (
+    format_report_summary,
+    read_study,
+    shrink_video,
+    write_report,
+)
 from tacimag.evaluation.rollout import wilson_interval
 from tacimag.evaluation.video import write_frames
 from tacimag.imagination.config import ImaginationConfig
@@ -64,17 +70,26 @@ def fake_video(path, n=12, h=64, w=96, noise=False):
     return write_frames(frames, path, fps=10)
 
 
-def fake_eval(folder, task, tactile, successes, n, videos=0):
-    folder.mkdir(parents=True, exist_ok=True)
+def make_eval(task, tactile, successes, n, videos=()) -> dict:
+    """An eval.json as ``tacimag evaluate`` writes it (2 checkpoints x n/2 inits), unsealed
+    like one written before the seal."""
     rollouts = [{"checkpoint": f"step_{k % 2:08d}", "init_seed": 100000 + k // 2, "steps": 150,
                  "success": k < successes} for k in range(n)]
+    checkpoints = ["step_00000000", "step_00000001"]
+    per_checkpoint = {c: sum(r["success"] for r in rollouts if r["checkpoint"] == c) / (n // 2)
+                      for c in checkpoints}
+    return {"run": f"/runs/{task}/{tactile}", "task": task, "tactile": tactile,
+            "success_rate": successes / n, "successes": successes, "n_rollouts": n,
+            "wilson95": list(wilson_interval(successes, n)), "checkpoints": checkpoints,
+            "inits": n // 2, "init_seeds": [100000 + i for i in range(n // 2)],
+            "per_checkpoint": per_checkpoint, "rollouts": rollouts, "videos": list(videos),
+            "duration_s": 12.5}
+
+
+def fake_eval(folder, task, tactile, successes, n, videos=0):
+    folder.mkdir(parents=True, exist_ok=True)
     paths = [str(fake_video(folder / "eval" / f"rollout_{i}.mp4")) for i in range(videos)]
-    ev = {"task": task, "tactile": tactile, "success_rate": successes / n,
-          "successes": successes, "n_rollouts": n, "wilson95": list(wilson_interval(successes, n)),
-          "checkpoints": ["step_00000000", "step_00000001"], "inits": n // 2,
-          "init_seeds": [100000 + i for i in range(n // 2)],
-          "per_checkpoint": {}, "rollouts": rollouts, "videos": paths, "duration_s": 12.5}
-    (folder / "eval.json").write_text(json.dumps(ev))
+    (folder / "eval.json").write_text(json.dumps(make_eval(task, tactile, successes, n, paths)))
 
 
 @pytest.fixture(scope="module")
@@ -213,6 +228,62 @@ def test_missing_pieces_never_crash(tmp_path):
     assert any("strip pih tacff" in w for w in paths["warnings"])
     assert "not run (model trained, fidelity not evaluated)" in md
     assert "no policy evaluations yet" in format_report_summary(partial)
+
+
+def _edit(ev: dict, **changes) -> dict:
+    return {**ev, **changes}
+
+
+def _rename(ev: dict, old: str, new: str) -> dict:
+    return {(new if k == old else k): v for k, v in ev.items()}
+
+
+def _flip_rollout(ev: dict) -> dict:
+    rollouts = [dict(r) for r in ev["rollouts"]]
+    rollouts[0]["success"] = not rollouts[0]["success"]
+    return {**ev, "rollouts": rollouts}
+
+
+EVAL_DAMAGE = {
+    "success_rate": (lambda ev: _edit(ev, success_rate=0.95), "success_rate 0.95 is not "
+                     "successes / n_rollouts (10/20)"),
+    "successes": (lambda ev: _edit(ev, successes=11, success_rate=11 / 20),
+                  "successes 11 is not the 10 successful rollouts"),
+    "rollout": (_flip_rollout, "successes 10 is not the 9 successful rollouts"),
+    "n_rollouts": (lambda ev: _edit(ev, n_rollouts=40), "n_rollouts 40 is not the 20 rollouts"),
+    "per_checkpoint": (lambda ev: _edit(ev, per_checkpoint={**ev["per_checkpoint"],
+                                                            "step_00000000": 0.9}),
+                       "per_checkpoint['step_00000000'] 0.9 is not"),
+    "wilson95": (lambda ev: _edit(ev, wilson95=[0.2, 0.7]), "wilson95 [0.2, 0.7] is not"),
+    "misspelt": (lambda ev: _rename(ev, "duration_s", "duration_z"),
+                 "unknown key(s) ['duration_z']"),
+    "missing": (lambda ev: {k: v for k, v in ev.items() if k != "checkpoints"},
+                "missing key(s) ['checkpoints']"),
+    "sealed-edit": (lambda ev: _edit(sealed(ev), duration_s=99.5),
+                    "does not match its json_sha256"),
+    "sealed-misspelt": (lambda ev: _rename(sealed(ev), "json_sha256", "json_sha257"),
+                        "unknown key(s) ['json_sha257']"),
+}
+
+
+@pytest.mark.parametrize("name", sorted(EVAL_DAMAGE))
+def test_damaged_eval_json_is_left_out_with_one_warning(tmp_path, name):
+    edit, problem = EVAL_DAMAGE[name]
+    seed_dir = tmp_path / "pih" / "vision" / "seed0"
+    seed_dir.mkdir(parents=True)
+    ev = make_eval("pih", "vision", 10, 20)
+    for good in (ev, sealed(ev)):  # written before the seal, and sealed: both read
+        (seed_dir / "eval.json").write_text(json.dumps(good, indent=2))
+        study = read_study(tmp_path)
+        assert study.cells[("pih", "vision")].seeds[0].success_rate == 0.5, study.warnings
+        assert study.warnings == [f"{tmp_path / 'study.json'}: missing; tasks and "
+                                  "configurations are taken from the folders found"]
+    (seed_dir / "eval.json").write_text(json.dumps(edit(ev), indent=2))
+    study = read_study(tmp_path)
+    assert ("pih", "vision") not in study.cells
+    warning = study.warnings[-1]
+    assert warning.startswith(f"{seed_dir / 'eval.json'}: ") and warning.endswith("; ignored")
+    assert problem in warning and "\n" not in warning, warning
 
 
 def test_summary_names_the_report_and_the_headline_table(study):

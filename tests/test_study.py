@@ -11,6 +11,7 @@ from pathlib import Path
 import pytest
 
 from tacimag.cli import main
+from tacimag.evaluation.report import read_study
 from tacimag.evaluation.study import StudySettings, build_plan, finished_units, unit_hashes
 
 TASKS, TACTILE, SEEDS = ["pih"], ["vision", "ff_imag"], [0]
@@ -64,7 +65,9 @@ def test_tiny_study_survives_a_kill_and_completes(tmp_path, capsys):
     assert "<table" in html and "data:image/png;base64" in html
     for run in ("vision", "ff_imag"):
         report = json.loads((root / "pih" / run / "seed0" / "eval.json").read_text())
-        assert report["n_rollouts"] == 2
+        assert report["n_rollouts"] == 2 and "json_sha256" in report  # sealed
+    # and what evaluate wrote passes the report's checks
+    assert not [w for w in read_study(root).warnings if "eval.json" in w]
 
     # the summaries outlive the machine: no weights or data, and the report's
     # success table rebuilt from them alone is the study's own

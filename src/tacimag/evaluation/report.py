@@ -22,6 +22,11 @@ The paper's own numbers (ManiFeel benchmark on IsaacGym) sit beside ours whereve
 paper reports the same task; they come from another simulator, so compare trends, not
 absolute values. Anything missing (a configuration not run, a model without metrics,
 an unreadable file) is shown as "not run" or listed under warnings, never raised.
+An ``eval.json`` is checked before it counts: its keys (none unknown, none of the first
+format's missing), every number that follows from its rollouts (``success_rate`` is
+``successes / n_rollouts``, the per-checkpoint and milestone rates, the Wilson intervals),
+and its seal (``json_sha256``) where it has one; files written before the seal are read
+after the other checks. A file that fails is left out with a one-line warning.
 
 The HTML embeds every image (PNG data URIs) and video (MP4 data URIs, or a downscaled
 MP4 / animated GIF when a file is big) and has inline CSS only: it opens from disk,
@@ -43,6 +48,8 @@ from datetime import datetime
 from pathlib import Path
 
 import numpy as np
+
+from tacimag.checksum import JSON_SEAL, seal_problem
 
 __all__ = [
     "CONFIG_LABELS",
@@ -111,11 +118,11 @@ _SEED_DIR = re.compile(r"seed(\d+)$")
 class SeedResult:
     seed: int
     success_rate: float
-    successes: int | None
-    n_rollouts: int | None
-    checkpoints: int | None
-    inits: int | None
-    duration_s: float | None
+    successes: int
+    n_rollouts: int
+    checkpoints: int
+    inits: int
+    duration_s: float
     videos: list[Path]
     milestones: dict[str, int] = field(default_factory=dict)  # name -> rollouts that reached it
 
@@ -194,31 +201,132 @@ def _video_path(raw: str, seed_dir: Path) -> Path | None:
     return None
 
 
+# eval.json (``tacimag evaluate``): the keys every version wrote, those added later (an
+# older file lacks them), and each rollout's. Anything else is a damaged or foreign file.
+_EVAL_KEYS = frozenset({"run", "task", "tactile", "checkpoints", "inits", "init_seeds",
+                        "n_rollouts", "successes", "success_rate", "wilson95", "per_checkpoint",
+                        "rollouts", "videos", "duration_s"})
+_EVAL_LATER_KEYS = frozenset({"milestones", "per_checkpoint_milestones", JSON_SEAL})
+_ROLLOUT_KEYS = frozenset({"init_seed", "success", "steps", "checkpoint"})
+_MILESTONE_KEYS = frozenset({"successes", "rate", "wilson95"})
+
+
+def _is_int(value, least: int = 0) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool) and value >= least
+
+
+def _is_interval(value, want: tuple[float, float]) -> bool:
+    # a recomputed interval (sqrt) may differ in the last bits from another version's
+    return (isinstance(value, list) and len(value) == 2
+            and all(_number(v) is not None for v in value)
+            and all(math.isclose(v, w, rel_tol=1e-9, abs_tol=1e-12) for v, w in zip(value, want)))
+
+
+def _eval_problem(ev: dict) -> str | None:
+    """What is wrong with an eval.json, or None: its seal where it has one (files written
+    before the seal are read without), its keys, and every number that follows from its
+    rollouts, so that an edited digit or a misspelt key is refused, never reported."""
+    from tacimag.evaluation.rollout import wilson_interval
+
+    if JSON_SEAL in ev and (problem := seal_problem(ev)):
+        return problem
+    if unknown := sorted(set(ev) - _EVAL_KEYS - _EVAL_LATER_KEYS):
+        return f"unknown key(s) {unknown}"
+    if missing := sorted(_EVAL_KEYS - set(ev)):
+        return f"missing key(s) {missing}"
+    for key in ("run", "task", "tactile"):
+        if not isinstance(ev[key], str):
+            return f"{key} is not a str"
+    checkpoints, inits, seeds = ev["checkpoints"], ev["inits"], ev["init_seeds"]
+    if not (isinstance(checkpoints, list) and checkpoints
+            and all(isinstance(c, str) for c in checkpoints)
+            and len(set(checkpoints)) == len(checkpoints)):
+        return "checkpoints is not a list of distinct names"
+    if not (_is_int(inits, 1) and isinstance(seeds, list) and all(_is_int(x) for x in seeds)
+            and len(set(seeds)) == len(seeds) == inits):
+        return f"init_seeds is not a list of inits ({inits!r}) distinct seeds"
+    for key in ("n_rollouts", "successes"):
+        if not _is_int(ev[key]):
+            return f"{key} is not a count"
+    if _number(ev["duration_s"]) is None or ev["duration_s"] < 0:
+        return "duration_s is not a duration"
+    if not (isinstance(ev["videos"], list) and all(isinstance(v, str) for v in ev["videos"])):
+        return "videos is not a list of paths"
+
+    with_milestones = "milestones" in ev
+    if with_milestones != ("per_checkpoint_milestones" in ev):
+        return "has only one of milestones and per_checkpoint_milestones"
+    milestones = ev.get("milestones", {})
+    if not (isinstance(milestones, dict) and all(
+            isinstance(m, dict) and set(m) == _MILESTONE_KEYS for m in milestones.values())):
+        return "milestones is not a dict of {successes, rate, wilson95}"
+    rollouts, pairs = ev["rollouts"], set()
+    want_keys = _ROLLOUT_KEYS | ({"milestones"} if with_milestones else set())
+    if not isinstance(rollouts, list):
+        return "rollouts is not a list"
+    for i, r in enumerate(rollouts):
+        if not (isinstance(r, dict) and set(r) == want_keys):
+            return f"rollouts[{i}] does not have the keys {sorted(want_keys)}"
+        if not (isinstance(r["success"], bool) and _is_int(r["steps"])
+                and r["checkpoint"] in checkpoints and r["init_seed"] in seeds):
+            return f"rollouts[{i}] is not a rollout of one of the checkpoints and init_seeds"
+        if with_milestones and not (isinstance(r["milestones"], dict)
+                                    and set(r["milestones"]) == set(milestones)
+                                    and all(isinstance(v, bool)
+                                            for v in r["milestones"].values())):
+            return f"rollouts[{i}] does not have the milestones {sorted(milestones)}"
+        pairs.add((r["checkpoint"], r["init_seed"]))
+    n = len(rollouts)
+    if not ev["n_rollouts"] == n == len(pairs) == len(checkpoints) * inits:
+        return (f"n_rollouts {ev['n_rollouts']} is not the {n} rollouts, one per checkpoint "
+                f"and init ({len(checkpoints)} x {inits})")
+
+    def rate(rows: list[dict], hit) -> float:
+        return sum(hit(r) for r in rows) / len(rows)
+
+    hits = sum(r["success"] for r in rollouts)
+    if ev["successes"] != hits:
+        return f"successes {ev['successes']} is not the {hits} successful rollouts"
+    if ev["success_rate"] != hits / n:
+        return f"success_rate {ev['success_rate']!r} is not successes / n_rollouts ({hits}/{n})"
+    if not _is_interval(ev["wilson95"], wilson_interval(hits, n)):
+        return f"wilson95 {ev['wilson95']!r} is not the Wilson interval of {hits}/{n}"
+    per = ev["per_checkpoint"]
+    by_checkpoint = {c: [r for r in rollouts if r["checkpoint"] == c] for c in checkpoints}
+    if not (isinstance(per, dict) and set(per) == set(checkpoints)):
+        return "per_checkpoint does not name each checkpoint"
+    for c, rows in by_checkpoint.items():
+        if per[c] != rate(rows, lambda r: r["success"]):
+            return f"per_checkpoint[{c!r}] {per[c]!r} is not its rollouts' success rate"
+    for name, m in milestones.items():
+        reached = sum(r["milestones"][name] for r in rollouts)
+        if (m["successes"] != reached or m["rate"] != reached / n
+                or not _is_interval(m["wilson95"], wilson_interval(reached, n))):
+            return f"milestones[{name!r}] is not what its {reached}/{n} rollouts give"
+    per_milestones = ev.get("per_checkpoint_milestones", {})
+    if with_milestones and not (isinstance(per_milestones, dict)
+                                and set(per_milestones) == set(checkpoints)):
+        return "per_checkpoint_milestones does not name each checkpoint"
+    for c, got in per_milestones.items():
+        rows = by_checkpoint[c]
+        want = {name: rate(rows, lambda r, name=name: r["milestones"][name])
+                for name in milestones}
+        if got != want:
+            return f"per_checkpoint_milestones[{c!r}] is not its rollouts' milestone rates"
+    return None
+
+
 def _seed_result(seed: int, seed_dir: Path, ev: dict, warnings: list[str]) -> SeedResult | None:
-    rollouts = ev.get("rollouts") if isinstance(ev.get("rollouts"), list) else None
-    successes, n = ev.get("successes"), ev.get("n_rollouts")
-    if rollouts is not None:
-        if not isinstance(successes, int):
-            successes = sum(bool(r.get("success")) for r in rollouts if isinstance(r, dict))
-        if not isinstance(n, int):
-            n = len(rollouts)
-    rate = _number(ev.get("success_rate"))
-    if rate is None and isinstance(successes, int) and isinstance(n, int) and n > 0:
-        rate = successes / n
-    if rate is None:
-        warnings.append(f"{seed_dir / 'eval.json'}: no success_rate; ignored")
+    problem = _eval_problem(ev)
+    if problem:
+        warnings.append(f"{seed_dir / 'eval.json'}: {problem}; ignored")
         return None
-    videos = [v for v in (_video_path(str(x), seed_dir) for x in ev.get("videos") or []) if v]
-    checkpoints = ev.get("checkpoints")
+    videos = [v for v in (_video_path(x, seed_dir) for x in ev["videos"]) if v]
     return SeedResult(
-        seed=seed, success_rate=rate,
-        successes=successes if isinstance(successes, int) else None,
-        n_rollouts=n if isinstance(n, int) else None,
-        checkpoints=len(checkpoints) if isinstance(checkpoints, list) else None,
-        inits=ev.get("inits") if isinstance(ev.get("inits"), int) else None,
-        duration_s=_number(ev.get("duration_s")), videos=videos,
-        milestones={k: int(m["successes"]) for k, m in (ev.get("milestones") or {}).items()
-                    if isinstance(m, dict) and isinstance(m.get("successes"), int)})
+        seed=seed, success_rate=float(ev["success_rate"]), successes=ev["successes"],
+        n_rollouts=ev["n_rollouts"], checkpoints=len(ev["checkpoints"]), inits=ev["inits"],
+        duration_s=float(ev["duration_s"]), videos=videos,
+        milestones={k: m["successes"] for k, m in ev.get("milestones", {}).items()})
 
 
 def read_study(study_dir: str | os.PathLike) -> Study:

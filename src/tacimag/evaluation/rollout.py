@@ -96,6 +96,7 @@ def evaluate_policy(run_dir: str, checkpoints: int = 10, inits: int = 50, worker
                     videos: int = 2, out: str | None = None, progress: bool = True) -> dict:
     from tqdm import tqdm
 
+    from tacimag.checksum import sealed
     from tacimag.data.store import EpisodeStore
     from tacimag.evaluation.video import write_frames
     from tacimag.models.checkpoint import CheckpointError, write_json
@@ -160,7 +161,8 @@ def evaluate_policy(run_dir: str, checkpoints: int = 10, inits: int = 50, worker
         "videos": video_files,
         "duration_s": time.time() - started,
     }
-    write_json(report, Path(out or run_dir) / "eval.json")
+    # sealed: the report refuses a file whose numbers were edited or damaged since
+    write_json(sealed(report), Path(out or run_dir) / "eval.json")
     return report
 
 
