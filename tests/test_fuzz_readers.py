@@ -5,8 +5,10 @@ Every case must end in one of two ways: the reader returns data equal to the
 original, or it refuses with one of the project's error types (DatasetError,
 CheckpointError, ValueError) and a one-line message. Any other exception, a
 hang (per-case timeout) or different data returned without complaint fails.
-Where a format has no integrity check, the silent cases are recorded by a
-strict xfail test that names them, so a fix shows up as an XPASS.
+The tests named ``..._never_read_silently`` / ``..._never_loaded_silently`` were
+strict xfails while their format had no integrity check; each now passes
+because of one (chunk CRC-32 on every read, sealed store attributes, sealed
+config.json, sha256 of the tensors, eval.json cross-checks and seal).
 """
 
 from __future__ import annotations
