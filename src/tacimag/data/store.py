@@ -37,9 +37,10 @@ Root attributes (``store.attrs``)
   It is not part of ``store.attrs``.
 
 Schema 1 stores (written before the seal and ``ends_crc32``) open unchecked on those two
-points, silently: their chunk record is still checked. The first write to one (``create(...,
-mode="append")``) rewrites its attributes as schema 2, sealed. A schema 2 store without a
-seal is refused, so damage cannot pass it off as an old store.
+points, silently: their chunk record is still checked. The first write of its attributes
+after ``create(..., mode="append")`` (a new attribute, or the next episode's commit)
+rewrites them as schema 2, sealed. A schema 2 store without a seal is refused, so damage
+cannot pass it off as an old store.
 
 Completeness
 ------------

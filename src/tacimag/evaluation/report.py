@@ -248,6 +248,8 @@ def _eval_problem(ev: dict) -> str | None:
     for key in ("n_rollouts", "successes"):
         if not _is_int(ev[key]):
             return f"{key} is not a count"
+    if _number(ev["success_rate"]) is None:
+        return "success_rate is not a number"
     if _number(ev["duration_s"]) is None or ev["duration_s"] < 0:
         return "duration_s is not a duration"
     if not (isinstance(ev["videos"], list) and all(isinstance(v, str) for v in ev["videos"])):
@@ -258,7 +260,8 @@ def _eval_problem(ev: dict) -> str | None:
         return "has only one of milestones and per_checkpoint_milestones"
     milestones = ev.get("milestones", {})
     if not (isinstance(milestones, dict) and all(
-            isinstance(m, dict) and set(m) == _MILESTONE_KEYS for m in milestones.values())):
+            isinstance(m, dict) and set(m) == _MILESTONE_KEYS and _is_int(m["successes"])
+            for m in milestones.values())):
         return "milestones is not a dict of {successes, rate, wilson95}"
     rollouts, pairs = ev["rollouts"], set()
     want_keys = _ROLLOUT_KEYS | ({"milestones"} if with_milestones else set())
