@@ -5,8 +5,10 @@ Every case must end in one of two ways: the reader returns data equal to the
 original, or it refuses with one of the project's error types (DatasetError,
 CheckpointError, ValueError) and a one-line message. Any other exception, a
 hang (per-case timeout) or different data returned without complaint fails.
-Where a format has no integrity check, the silent cases are recorded by a
-strict xfail test that names them, so a fix shows up as an XPASS.
+The tests named ``..._never_read_silently`` / ``..._never_loaded_silently`` were
+strict xfails while their format had no integrity check; each now passes
+because of one (chunk CRC-32 on every read, sealed store attributes, sealed
+config.json, sha256 of the tensors, eval.json cross-checks and seal).
 """
 
 from __future__ import annotations
@@ -21,10 +23,12 @@ import numpy as np
 import pytest
 import torch
 
+from tacimag.checksum import sealed
 from tacimag.data import EpisodeStore
 from tacimag.data.collect import collect
 from tacimag.data.store import DatasetError
 from tacimag.evaluation.report import read_study
+from tacimag.evaluation.rollout import wilson_interval
 from tacimag.imagination.config import ImaginationConfig
 from tacimag.imagination.pretrained import load_pretrained
 from tacimag.imagination.train import train_imagination
@@ -181,11 +185,9 @@ def test_store_metadata_damage_never_crashes_or_hangs(store_metadata_fuzz):
 
 
 def test_store_metadata_damage_never_changes_the_arrays(store, store_metadata_fuzz):
-    # the silently read cases of metadata damage differ in attrs only (next test)
+    # not even the attrs: they are sealed (next test)
     path, original = store
-    for detail in store_metadata_fuzz["wrong"]:
-        name, how = detail.split(": ", 1)
-        assert name == ".zattrs", detail
+    assert not store_metadata_fuzz["wrong"], "\n".join(store_metadata_fuzz["wrong"])
     # and an edited data/<key>/.zarray never yields other arrays without complaint
     rng = np.random.default_rng(8)
     for zarray in sorted(path.glob("data/*/.zarray")):
@@ -197,11 +199,8 @@ def test_store_metadata_damage_never_changes_the_arrays(store, store_metadata_fu
             assert outcome in ("equal", "refused"), detail
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "EpisodeStore.open (src/tacimag/data/store.py) returns the root .zattrs as they are: "
-    "they carry no checksum, so an edited value (camera, sim_config field names, the "
-    "chunk record's base64) is read as the store's attributes without complaint"))
 def test_store_attrs_damage_is_never_read_silently(store):
+    # the root attributes are sealed (tacimag_attrs_sha256), checked at open
     path, original = store
     zattrs = path / ".zattrs"
     mutated = zattrs.read_bytes().replace(b'"camera": "wrist"', b'"camera": "wrost"')
@@ -216,12 +215,9 @@ def test_store_chunk_damage_never_crashes_or_hangs(store_chunk_fuzz):
     assert_no_crash_or_hang(store_chunk_fuzz)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "EpisodeStore.episode / LazyArray._read (src/tacimag/data/store.py) decode chunks "
-    "without comparing them to the store's recorded crc32: a byte flipped inside a "
-    "chunk's compressed payload can decode to different values that are returned "
-    "silently (9 of these 60 cases); only EpisodeStore.verify() checks the checksums"))
 def test_store_chunk_damage_is_never_read_silently(store_chunk_fuzz):
+    # every read compares each chunk it decodes with the recorded crc32 (9 of these 60
+    # cases decode to other values and were returned silently before)
     assert not store_chunk_fuzz["wrong"], "\n".join(store_chunk_fuzz["wrong"])
 
 
@@ -294,12 +290,8 @@ def test_model_config_structure_damage_is_refused(model_folder):
         assert outcome == "refused", detail
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "load_pretrained (src/tacimag/imagination/pretrained.py) takes config.json's "
-    "numbers as they are: the normalisation ranges of spec (state_min, state_max, "
-    "tactile_scale) carry no checksum, so an edited digit loads a model that "
-    "normalises with another range, silently"))
 def test_model_config_digit_edit_is_never_loaded_silently(model_folder):
+    # config.json is sealed (json_sha256), checked by load_pretrained
     folder, original = model_folder
     path = folder / "config.json"
     meta = json.loads(path.read_text())
@@ -342,12 +334,8 @@ def test_model_header_damage_is_refused_or_harmless(model_folder):
         assert outcome in ("equal", "refused"), detail
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "load_pretrained / read_tensors (src/tacimag/imagination/pretrained.py, "
-    "src/tacimag/models/checkpoint.py) have no checksum of the weights: a byte "
-    "flipped in the tensor data of model.safetensors loads a model with a "
-    "different weight, silently"))
 def test_model_weights_flip_is_never_loaded_silently(model_folder):
+    # the safetensors header records the sha256 of the tensors, checked by read_tensors
     folder, original = model_folder
     path = folder / "model.safetensors"
     data = bytearray(path.read_bytes())
@@ -357,6 +345,26 @@ def test_model_weights_flip_is_never_loaded_silently(model_folder):
     assert outcome in ("equal", "refused"), detail
 
 
+def test_model_checksum_records_damage_is_refused(model_folder):
+    # neither record can be damaged into "an old file without one"
+    folder, original = model_folder
+    weights, config = folder / "model.safetensors", folder / "config.json"
+    header_end = 8 + int.from_bytes(weights.read_bytes()[:8], "little")
+    header = weights.read_bytes()[:header_end]
+    recorded = json.loads(header[8:])["__metadata__"]["tacimag_sha256"].encode()
+    cases = [(weights, b"__metadata__", b"__metadatb__"),
+             (weights, b"tacimag_sha256", b"tacimag_sha257"),
+             (weights, recorded, recorded[:-1] + (b"0" if recorded[-1:] != b"0" else b"1")),
+             (config, b'"json_sha256"', b'"json_sha257"'),
+             (config, b'"format_version": 2', b'"format_version": 1')]
+    for path, old, new in cases:
+        data = path.read_bytes()
+        assert data.count(old) == 1, old
+        outcome, detail = load_case(folder, original, path, data.replace(old, new),
+                                    f"{path.name}: {old!r} -> {new!r}")
+        assert outcome == "refused", detail
+
+
 # --- eval.json through read_study -------------------------------------------
 
 
@@ -364,7 +372,7 @@ EVAL = {
     "run": "/runs/pih/ff_imag/seed0", "task": "pih", "tactile": "ff_imag",
     "checkpoints": ["step_000300", "step_000400"], "inits": 3,
     "init_seeds": [100000, 100001, 100002], "n_rollouts": 6, "successes": 4,
-    "success_rate": 0.6666666666666666, "wilson95": [0.3, 0.9032],
+    "success_rate": 0.6666666666666666, "wilson95": list(wilson_interval(4, 6)),
     "per_checkpoint": {"step_000300": 0.6666666666666666, "step_000400": 0.6666666666666666},
     "milestones": {}, "per_checkpoint_milestones": {"step_000300": {}, "step_000400": {}},
     "rollouts": [{"init_seed": 100000 + i % 3, "success": i % 3 != 2, "steps": 40 + i,
@@ -411,21 +419,40 @@ def test_truncated_eval_json_is_refused(study):
         assert outcome == "refused", detail
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "read_study / _seed_result (src/tacimag/evaluation/report.py) take eval.json's "
-    "numbers as they are: eval.json carries no checksum and its success_rate is not "
-    "checked against successes / n_rollouts, so a flipped digit changes the reported "
-    "success rate silently (and a misspelt key, e.g. checkpoints or duration_s, drops "
-    "that field without a warning)"))
 def test_eval_json_digit_flip_is_never_read_silently(study):
+    # read_study checks success_rate against successes / n_rollouts (and every other
+    # number that follows from the rollouts) and refuses unknown or missing keys
     root, original = study
     path = root / "pih" / "ff_imag" / "seed0" / "eval.json"
     text = path.read_text()
     i = text.index('"success_rate": 0.6') + len('"success_rate": 0.')
-    mutated = (text[:i] + "9" + text[i + 1:]).encode()
-    outcome, detail = run_case(lambda: read_cell(root), lambda value: value == original,
-                               path, mutated, "success_rate 0.66... -> 0.96...")
-    assert outcome in ("equal", "refused"), detail
+    cases = [(text[:i] + "9" + text[i + 1:], "success_rate 0.66... -> 0.96...")]
+    for key in ("checkpoints", "duration_s"):
+        cases.append((text.replace(f'"{key}"', f'"{key[:-1]}z"', 1), f"key {key} misspelt"))
+    for mutated, what in cases:
+        outcome, detail = run_case(lambda: read_cell(root), lambda value: value == original,
+                                   path, mutated.encode(), what)
+        assert outcome in ("equal", "refused"), detail
+
+
+def test_sealed_eval_json_damage_is_never_read_silently(tmp_path):
+    # as tacimag evaluate writes it now: sealed, so no edited number reads either
+    root = tmp_path / "study"
+    write_json({"tasks": ["pih"], "tactile": ["ff_imag"], "seeds": [0]}, root / "study.json")
+    path = root / "pih" / "ff_imag" / "seed0" / "eval.json"
+    write_json(sealed(EVAL), path)
+    original = read_cell(root)
+    # duration_s follows from nothing else in the file: only the seal tells
+    text = path.read_text()
+    assert text.count('"duration_s": 12.5') == 1
+    outcome, detail = run_case(lambda: read_cell(root), lambda value: value == original, path,
+                               text.replace('"duration_s": 12.5', '"duration_s": 13.5').encode(),
+                               "duration_s 12.5 -> 13.5")
+    assert outcome == "refused", detail
+    result = fuzz([path], root, lambda: read_cell(root), lambda value: value == original,
+                  n_cases=60, seed=9)
+    assert_no_crash_or_hang(result)
+    assert not result["wrong"], "\n".join(result["wrong"])
 
 
 def test_fuzzing_restores_the_files(store, model_folder, study):
