@@ -11,6 +11,12 @@ Action (float32, values clipped to [-1, 1]): ``[dx, dy, dz, rx, ry, rz(, g)]``
 where the position delta is scaled by 0.01 m and the axis-angle rotation (world
 frame, about the TCP) by 0.05 rad, and ``g`` (tasks with a gripper) is the
 finger command: -1 fully open (52 mm), +1 closed.
+
+Episodes end by ``terminated`` on the task's success and by ``truncated`` at the
+task's ``max_episode_steps``: the environment owns its time limit (the gymnasium
+ids add no ``TimeLimit``). ``render_mode="rgb_array"`` makes ``render()`` the
+front camera image for gymnasium's wrappers (``RecordVideo``), at ``render_fps``
+= the control rate.
 """
 
 from __future__ import annotations
@@ -57,7 +63,15 @@ class TacimagEnv(gym.Env):
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 20}
 
-    def __init__(self, task: Task, config: SimConfig | None = None):
+    def __init__(
+        self, task: Task, config: SimConfig | None = None, render_mode: str | None = None
+    ):
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(
+                f"render_mode={render_mode!r} is not supported: use 'rgb_array' (render() "
+                "returns the front camera image) or None"
+            )
+        self.render_mode = render_mode
         self.config = config or SimConfig()
         self.config.validate()
         self.task = task
@@ -100,7 +114,7 @@ class TacimagEnv(gym.Env):
         self._camera_option.geomgroup[:] = 0
         self._camera_option.geomgroup[:3] = 1
         self._camera_option.sitegroup[:] = 0
-        if c.render_cameras:
+        if c.render_cameras or render_mode == "rgb_array":
             self._camera_renderer = mujoco.Renderer(m, c.camera_height, c.camera_width)
 
         self.action_space = spaces.Box(-1.0, 1.0, (self.action_dim,), dtype=np.float32)
@@ -149,7 +163,8 @@ class TacimagEnv(gym.Env):
         return obs, float(success), success, truncated, info
 
     def render(self) -> np.ndarray:
-        """The front camera image (gymnasium's ``rgb_array`` mode)."""
+        """The front camera image, uint8 H x W x 3 (gymnasium's ``rgb_array`` mode;
+        also without a render mode, where the cameras are on)."""
         return self._render_camera("front")
 
     def close(self):
@@ -287,7 +302,7 @@ class TacimagEnv(gym.Env):
     # ------------------------------------------------------------ observation
     def _render_camera(self, name: str) -> np.ndarray:
         if self._camera_renderer is None:
-            raise RuntimeError("cameras are off (render_cameras=False)")
+            raise RuntimeError("cameras are off (render_cameras=False and no render_mode)")
         self._camera_renderer.update_scene(self.data, name, self._camera_option)
         image = self._camera_renderer.render()
         brightness = {"front": self.task.front_brightness,
@@ -345,7 +360,7 @@ class TacimagEnv(gym.Env):
 
     def _observe(self) -> dict[str, np.ndarray]:
         obs: dict[str, np.ndarray] = {}
-        if self._camera_renderer is not None:
+        if self.config.render_cameras:
             obs["rgb_wrist"] = self._render_camera("wrist")
             obs["rgb_front"] = self._render_camera("front")
         for sensor in self.sensors:
@@ -354,5 +369,8 @@ class TacimagEnv(gym.Env):
             obs["tactile_ff" + sensor.suffix] = field
         obs["ee_pos"] = self.tcp_pos.astype(np.float32)
         obs["ee_quat"] = self.tcp_quat.astype(np.float32)
-        obs["gripper"] = np.array([self.opening], dtype=np.float32)
+        # MuJoCo's soft joint limits let a finger overshoot its travel slightly
+        # under load; the observation stays in the declared range
+        opening = min(max(self.opening, 0.0), 2 * FINGER_TRAVEL)
+        obs["gripper"] = np.array([opening], dtype=np.float32)
         return obs
