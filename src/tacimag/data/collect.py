@@ -28,6 +28,7 @@ import tacimag
 from tacimag.data.store import EpisodeStore
 from tacimag.sim import SimConfig, TacimagEnv, make
 from tacimag.sim.tasks import TASKS
+from tacimag.testing_hooks import kill_point
 
 _worker_env: TacimagEnv | None = None
 
@@ -44,6 +45,7 @@ def run_expert_episode(env: TacimagEnv, seed: int) -> tuple[dict[str, np.ndarray
             steps[key].append(value)
         steps["action"].append(np.asarray(action, dtype=np.float32))
         obs, _, terminated, truncated, info = env.step(action)
+        kill_point("collect.step")
         if terminated or truncated:
             break
     return {key: np.stack(values) for key, values in steps.items()}, bool(info["success"])

@@ -119,6 +119,8 @@ import numpy as np
 import zarr
 from zarr.storage import LocalStore
 
+from tacimag.testing_hooks import kill_point
+
 __all__ = ["DatasetError", "EpisodeStore", "LazyArray", "KNOWN_KEYS", "SCHEMA_VERSION"]
 
 SCHEMA_VERSION = 1
@@ -1239,6 +1241,7 @@ class EpisodeStore:
         self._write_rows(arrays, n_steps, new_steps)
         chunks = self._next_chunk_record(arrays, n_steps, new_steps)
         self._write_index(new_steps)
+        kill_point("store.commit")
         self._write_commit_record(new_steps, meta_json, chunks)
         return self._n_episodes - 1
 
