@@ -10,6 +10,7 @@ import json
 import os
 import shutil
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -18,10 +19,11 @@ from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
 
 from tacimag.models.errors import CheckpointError
+from tacimag.testing_hooks import kill_point
 
 __all__ = ["CheckpointError", "read_json", "write_json", "read_folder_config", "config_from_dict",
            "read_tensors", "write_tensors", "load_module_state", "optimizer_tensors",
-           "load_optimizer", "save_training_state", "latest_training_state"]
+           "load_optimizer", "save_training_state", "prune_checkpoints", "latest_training_state"]
 
 
 def write_json(obj: Any, path: str | Path) -> None:
@@ -146,20 +148,39 @@ def load_optimizer(optimizer: torch.optim.Optimizer, tensors: dict[str, torch.Te
 
 
 def save_training_state(folder: Path, step: int, tensors: dict[str, torch.Tensor], meta: dict,
-                        keep: int = 2) -> Path:
-    """Write ``folder/checkpoints/step_<N>`` atomically; keep the newest ``keep``."""
+                        keep: int = 2, export: Callable[[Path], None] | None = None) -> Path:
+    """Write ``folder/checkpoints/step_<N>`` atomically; keep the newest ``keep``.
+
+    Everything goes into a temporary folder first, ``export``'s files (the
+    inference weights) included, and one rename puts it in place: a killed
+    process leaves the checkpoint whole or absent, never without its weights.
+    """
     root = Path(folder) / "checkpoints"
     root.mkdir(parents=True, exist_ok=True)
     final = root / f"step_{step:08d}"
     tmp = Path(tempfile.mkdtemp(dir=root, prefix=f".step_{step:08d}."))
     write_tensors(tensors, tmp / "state.safetensors")
     write_json({**meta, "step": step}, tmp / "state.json")
+    kill_point("checkpoint.write")
+    if export is not None:
+        export(tmp)
     if final.exists():
         shutil.rmtree(final)
     os.replace(tmp, final)
+    prune_checkpoints(folder, keep)
+    return final
+
+
+def prune_checkpoints(folder: Path, keep: int) -> None:
+    """Remove all but the newest ``keep`` checkpoints and any a killed process left half-written.
+
+    Half-written ones are the temporary ``.step_*`` folders; nothing ever reads them.
+    """
+    root = Path(folder) / "checkpoints"
+    for partial in root.glob(".step_*"):
+        shutil.rmtree(partial, ignore_errors=True)
     for old in sorted(root.glob("step_*"))[:-keep]:
         shutil.rmtree(old, ignore_errors=True)
-    return final
 
 
 def latest_training_state(folder: Path) -> Path | None:

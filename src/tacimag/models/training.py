@@ -8,14 +8,22 @@ then for each step draw a seeded batch, take a step, update the EMA; every
 save the training state (model, EMA, optimiser, schedule) and hand the EMA
 model to ``export``. Batches come from ``numpy.random.default_rng([seed, step,
 rank])``, so a resumed run sees exactly the batches an uninterrupted one would.
+
+Killed at any moment (SIGKILL), a run resumes to the weights an uninterrupted
+run of the same seed reaches, bit for bit on the same machine and thread count
+(tests/test_kill_resume.py): a checkpoint, exported weights included, appears
+whole in one rename or not at all; a resumed run first removes half-written
+checkpoints and drops the log lines past the checkpoint it resumes from.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -30,12 +38,14 @@ from tacimag.models.checkpoint import (
     load_module_state,
     load_optimizer,
     optimizer_tensors,
+    prune_checkpoints,
     read_json,
     read_tensors,
     save_training_state,
     write_json,
 )
 from tacimag.models.ema import EMA
+from tacimag.testing_hooks import kill_point
 
 
 @dataclass(frozen=True)
@@ -79,7 +89,8 @@ def run_training(model: nn.Module, out_dir: str | Path, identity: dict, settings
             same identity resumes, another identity is refused.
         sample_batch: draws a training batch from the given seeded generator.
         export: called with (EMA model, step, checkpoint folder) at each
-            checkpoint, to write inference weights.
+            checkpoint, to write inference weights; the folder is the
+            checkpoint's temporary one, put in place once ``export`` returns.
         validate: returns metrics of the EMA model, logged to ``log.jsonl``.
     """
     out_dir = Path(out_dir)
@@ -92,6 +103,8 @@ def run_training(model: nn.Module, out_dir: str | Path, identity: dict, settings
     ema = EMA(model, power=settings.ema_power)
 
     start_step = 0
+    if accelerator.is_main_process:
+        prune_checkpoints(out_dir, settings.keep_checkpoints)  # what a killed run left
     state_dir = latest_training_state(out_dir)
     if state_dir is not None:
         meta = read_json(state_dir / "state.json")
@@ -106,6 +119,8 @@ def run_training(model: nn.Module, out_dir: str | Path, identity: dict, settings
 
     prepared, optimizer = accelerator.prepare(model, optimizer)
     log_path = out_dir / "log.jsonl"
+    if accelerator.is_main_process:
+        truncate_log(log_path, start_step)
     bar = tqdm(total=settings.steps, initial=start_step, desc=desc, unit="step",
                disable=not (progress and accelerator.is_main_process))
     started = time.time()
@@ -118,6 +133,7 @@ def run_training(model: nn.Module, out_dir: str | Path, identity: dict, settings
             loss = accelerator.unwrap_model(prepared).compute_loss(batch, generator=generator)
         accelerator.backward(loss)
         optimizer.step()
+        kill_point("train.step")
         lr_schedule.step()
         optimizer.zero_grad(set_to_none=True)
         ema.update(model)
@@ -135,19 +151,42 @@ def run_training(model: nn.Module, out_dir: str | Path, identity: dict, settings
                 record.update(validate(ema.averaged_model(model)))
                 shown = {k: f"{v:.4f}" for k, v in record.items() if k.startswith("val")}
                 bar.set_postfix(loss=f"{loss_value:.4f}", **shown)
+        if record is not None and accelerator.is_main_process:
+            # before the checkpoint: a resumed run drops the lines past its checkpoint
+            with open(log_path, "a") as f:
+                f.write(json.dumps(record) + "\n")
         if accelerator.is_main_process and (done % settings.checkpoint_every == 0 or last):
             opt_tensors, opt_meta = optimizer_tensors(optimizer)
             tensors = {f"model.{k}": v for k, v in model.state_dict().items()}
             tensors.update(opt_tensors)
             tensors.update(ema.state_tensors())
-            folder = save_training_state(
+            save_training_state(
                 out_dir, done, tensors,
                 {"optimizer": opt_meta, "lr_schedule": lr_schedule.state_dict()},
                 keep=settings.keep_checkpoints,
+                export=partial(export, ema.averaged_model(model), done),
             )
-            export(ema.averaged_model(model), done, folder)
-        if record is not None and accelerator.is_main_process:
-            with open(log_path, "a") as f:
-                f.write(json.dumps(record) + "\n")
     bar.close()
     return out_dir
+
+
+def truncate_log(log_path: Path, step: int) -> None:
+    """Keep the log lines of steps up to ``step``, the checkpoint a run resumes from.
+
+    A killed run may have logged steps past its last checkpoint; the resumed
+    run logs them again, so the log ends as an uninterrupted run's does.
+    """
+    if not log_path.is_file():
+        return
+    lines = log_path.read_text().splitlines(keepends=True)
+    kept = []
+    for line in lines:
+        try:
+            if json.loads(line)["step"] <= step:
+                kept.append(line)
+        except (json.JSONDecodeError, KeyError, TypeError):
+            pass  # a line cut short by the kill
+    if kept != lines:
+        tmp = log_path.with_name(f".{log_path.name}.tmp")
+        tmp.write_text("".join(kept))
+        os.replace(tmp, log_path)
