@@ -104,6 +104,7 @@ def train_policy(data: str, out: str, config: PolicyConfig, imagination: str | N
                                     torch.Generator().manual_seed(config.seed))[:, 0].numpy()
     spec = fit_policy_spec(store.attrs.get("task", "unknown"), camera, keys_state, fit_frames,
                            config.modality, tactile_values)
+    torch.manual_seed(config.seed)  # the initial weights: the same seed, the same run
     policy = DiffusionPolicy(config, spec, training_source)
 
     episode_ends = np.cumsum([len(store.episode(i, keys=["action"])["action"]) for i in all_ids])
