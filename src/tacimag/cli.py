@@ -164,6 +164,8 @@ def cmd_train_imagination(args) -> int:
         overrides["camera"] = args.camera
     if args.batch_size is not None:
         overrides["batch_size"] = args.batch_size
+    if args.checkpoint_every is not None:
+        overrides["checkpoint_every"] = overrides["val_every"] = args.checkpoint_every
     config = ImaginationConfig.preset(args.preset, args.modality, **overrides)
     config.validate()
     out = train_imagination(args.data, args.out, config)
@@ -353,6 +355,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--batch-size", type=int)
     p.add_argument("--camera", help="camera key to condition on (default: the task's camera)")
     p.add_argument("--prediction-type", choices=["epsilon", "sample"])
+    p.add_argument("--checkpoint-every", type=int,
+                   help="steps between checkpoints, which a rerun resumes from")
     p.set_defaults(func=cmd_train_imagination)
 
     p = sub.add_parser("eval-imagination", help="imagination fidelity on held-out episodes")
