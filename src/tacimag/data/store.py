@@ -143,6 +143,7 @@ import zarr
 from zarr.storage import LocalStore
 
 from tacimag.checksum import seal_problem, sealed
+from tacimag.testing_hooks import kill_point
 
 __all__ = ["DatasetError", "EpisodeStore", "LazyArray", "KNOWN_KEYS", "SCHEMA_VERSION"]
 
@@ -1363,6 +1364,7 @@ class EpisodeStore:
         self._write_rows(arrays, n_steps, new_steps)
         chunks = self._next_chunk_record(arrays, n_steps, new_steps)
         self._write_index(new_steps)
+        kill_point("store.commit")
         self._write_commit_record(new_steps, meta_json, chunks)
         return self._n_episodes - 1
 

@@ -111,6 +111,7 @@ def train_policy(data: str, out: str, config: PolicyConfig, imagination: str | N
                                     torch.Generator().manual_seed(config.seed))[:, 0].numpy()
     spec = fit_policy_spec(store.attrs.get("task", "unknown"), camera, keys_state, fit_frames,
                            config.modality, tactile_values)
+    torch.manual_seed(config.seed)  # the initial weights: the same seed, the same run
     policy = DiffusionPolicy(config, spec, training_source)
 
     if config.image_size and tuple(data_arrays[camera].shape[1:3]) != tuple(config.image_size):
