@@ -33,6 +33,7 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
+from tacimag.checksum import JSON_SEAL
 from tacimag.cli import main
 from tacimag.data import EpisodeStore
 from tacimag.testing_hooks import ENV as KILL_ENV
@@ -142,8 +143,9 @@ def test_policy_killed_mid_step_resumes_to_the_same_weights(tmp_path, refs):
     assert_same_training(out, refs / "policy", "policy.safetensors")
 
     def config(run_dir: Path) -> dict:
+        # the run folder differs, and with it the seal over the whole file
         return {k: v for k, v in json.loads((run_dir / "config.json").read_text()).items()
-                if k != "run_dir"}
+                if k not in ("run_dir", JSON_SEAL)}
 
     assert config(out) == config(refs / "policy")
 
@@ -167,9 +169,10 @@ def markers(root: Path) -> dict[str, dict]:
 
 
 def evaluation(run_dir: Path) -> dict:
-    """eval.json without its paths and wall time."""
+    """eval.json without its paths and wall time (nor the seal, which covers them)."""
     report = json.loads((run_dir / "eval.json").read_text())
-    return {k: v for k, v in report.items() if k not in ("run", "videos", "duration_s")}
+    return {k: v for k, v in report.items()
+            if k not in ("run", "videos", "duration_s", JSON_SEAL)}
 
 
 def test_study_killed_mid_unit_reruns_to_the_same_results(tmp_path, refs):
