@@ -123,14 +123,16 @@ def refs(tmp_path_factory) -> Path:
     return root
 
 
-@pytest.mark.parametrize("point, n", [
-    ("collect.step", 30),  # in the second episode, the first one stored
-    ("store.commit", 2),  # the second episode's rows on disk, its commit not
+@pytest.mark.parametrize("point, n, stored", [
+    ("collect.step", 30, 1),  # in the second episode, the first one stored
+    ("store.commit", 2, 1),  # the second episode's rows on disk, its commit not
+    ("store.create", 1, None),  # the root attributes written, meta/ and data/ not yet
 ])
-def test_killed_collection_appended_equals_uninterrupted(tmp_path, refs, point, n):
+def test_killed_collection_appended_equals_uninterrupted(tmp_path, refs, point, n, stored):
     out = tmp_path / "pih.zarr"
     killed(point, n, *COLLECT, "--out", str(out))
-    assert len(EpisodeStore.open(out)) == 1  # it opens, with the finished episode
+    if stored is not None:
+        assert len(EpisodeStore.open(out)) == stored  # it opens, with the finished episode
     run(*COLLECT, "--out", str(out), "--append")
     assert_same_files(out, refs / "data")
 
@@ -209,3 +211,20 @@ def test_study_killed_mid_unit_reruns_to_the_same_results(tmp_path, refs):
     ev = evaluation(run_dir)
     assert f"| {ev['successes']} / {ev['n_rollouts']} |" in (root / "report.md").read_text()
     shutil.rmtree(root)  # weights and videos: free the disk for the tests after
+
+
+def test_a_run_killed_writing_its_first_run_json_starts_over(tmp_path):
+    from tacimag.models.training import check_run_folder
+
+    identity = {"kind": "test", "seed": 0}
+    out = tmp_path / "run"
+    out.mkdir()
+    leftover = out / ".run.json.k2j4.tmp"  # what write_json's temporary copy is called
+    leftover.write_text('{"kind": "te')
+    check_run_folder(out, identity)  # only the leftover: accepted, and it is gone
+    assert not leftover.exists()
+    leftover.write_text('{"kind": "te')
+    (out / "notes.txt").write_text("mine")  # anything else: refused, nothing touched
+    with pytest.raises(FileExistsError, match="not a tacimag training run"):
+        check_run_folder(out, identity)
+    assert leftover.exists() and (out / "notes.txt").read_text() == "mine"

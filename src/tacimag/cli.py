@@ -58,7 +58,10 @@ def cmd_collect(args) -> int:
     if mode == "append" and Path(args.out).exists():
         from tacimag.data import EpisodeStore
 
-        total = max(0, total - len(EpisodeStore.open(args.out)))
+        try:
+            total = max(0, total - len(EpisodeStore.open(args.out)))
+        except DatasetError:
+            pass  # e.g. killed while being created: collect() continues it or refuses it
     bars = []  # opened at the first stored episode: a refusal prints only its own line
 
     def progress(n: int) -> None:

@@ -10,6 +10,8 @@ the moment of death deterministic.
 
 The points:
 
+* ``store.create``: a new store's root attributes are written, its ``meta/``
+  and ``data/`` groups are not;
 * ``collect.step``: an expert episode's step, before the episode is stored;
 * ``store.commit``: an episode's rows and index entry are on disk, its commit
   record is not;

@@ -145,17 +145,16 @@ def collect(task: str, episodes: int, out: str, seed: int = 0, workers: int = 1,
     if mode == "append" and not Path(out).exists():
         mode = "x"  # nothing to continue: start the store
     if mode == "append":
-        # continue a previous collection: same configuration, seeds after the last one
-        previous = EpisodeStore.open(out)
-        if previous.attrs.get("sim_config") not in (None, attrs["sim_config"]):
-            raise ValueError(f"{out}: stored with another simulator configuration; "
-                             "append needs the same preset and settings")
-        attrs["seed"] = previous.attrs.get("seed", seed)
-        seeds = [s for s in previous.attrs.get("seeds", []) if s is not None]
-        first_seed = (max(seeds) + 1) if seeds else seed
+        # continue a previous collection (also one killed while its store was being
+        # created): the same configuration, the seeds after the last one; the store's
+        # own first seed stays whatever ``seed`` says now
+        attrs.pop("seed")
+        store = EpisodeStore.create(out, attrs, mode="append")  # refuses other settings
+        seeds = [s for s in store.attrs.get("seeds", []) if s is not None]
+        first_seed = (max(seeds) + 1) if seeds else store.attrs.get("seed", seed)
     else:
+        store = EpisodeStore.create(out, attrs, mode=mode)
         first_seed = seed
-    store = EpisodeStore.create(out, attrs, mode=mode)
     wanted = episodes - len(store)
     if wanted <= 0:
         return store

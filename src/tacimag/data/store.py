@@ -631,6 +631,7 @@ class EpisodeStore:
         root = zarr.open_group(
             store=LocalStore(p), mode="w-", zarr_format=2, attributes=_as_written(full_attrs)
         )
+        kill_point("store.create")
         store = cls(spath, root, writable=True)
         store._attrs = copy.deepcopy(full_attrs)
         store._is_tacimag = True

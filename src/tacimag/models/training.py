@@ -66,6 +66,13 @@ def check_run_folder(out_dir: Path, identity: dict) -> None:
     """Refuse to reuse a folder that holds something else (nothing is changed)."""
     identity = json.loads(json.dumps(identity))
     run_file = out_dir / "run.json"
+    if out_dir.is_dir():
+        # a run killed while writing its first run.json leaves only that file's temporary
+        # copy (write_json's ".run.json.*.tmp"): the folder holds nothing else, so start over
+        leftovers = {p for p in out_dir.glob(".run.json.*.tmp") if p.is_file()}
+        if leftovers and set(out_dir.iterdir()) == leftovers:
+            for p in leftovers:
+                p.unlink()
     if out_dir.exists() and any(out_dir.iterdir()):
         if not run_file.is_file():
             raise FileExistsError(f"{out_dir} exists and is not a tacimag training run; "
