@@ -21,16 +21,6 @@ OLD_FF_SETTINGS = {"force_cosine_threshold_n", "force_cosine_threshold_rule",
 OLD_RGB_SETTINGS = {"contact_pixel_threshold", "contact_dilate_px", "psnr_cap_db"}
 
 
-@pytest.fixture
-def no_lpips_weights(tmp_path, monkeypatch):
-    monkeypatch.setenv("HOME", str(tmp_path / "home"))
-    monkeypatch.setenv("TORCH_HOME", str(tmp_path / "torch"))
-    monkeypatch.delenv("XDG_CACHE_HOME", raising=False)
-    monkeypatch.delenv("TACIMAG_LPIPS_WEIGHTS", raising=False)
-    monkeypatch.delenv("TACIMAG_ALEXNET_WEIGHTS", raising=False)
-    return tmp_path
-
-
 # --- a synthetic task: the tactile signal is a function of the conditioning ------------
 def _conditioning(rng, n, h=32, w=40):
     state = rng.uniform(-1.0, 1.0, (n, 7)).astype(np.float32)

@@ -221,16 +221,6 @@ def test_baseline_shapes():
 
 
 # --- LPIPS ----------------------------------------------------------------------------
-@pytest.fixture
-def no_lpips_weights(tmp_path, monkeypatch):
-    monkeypatch.setenv("HOME", str(tmp_path / "home"))
-    monkeypatch.setenv("TORCH_HOME", str(tmp_path / "torch"))
-    monkeypatch.delenv("XDG_CACHE_HOME", raising=False)
-    monkeypatch.delenv("TACIMAG_LPIPS_WEIGHTS", raising=False)
-    monkeypatch.delenv("TACIMAG_ALEXNET_WEIGHTS", raising=False)
-    return tmp_path
-
-
 def test_lpips_unavailable_gives_clear_reason(no_lpips_weights):
     ok, reason = M.lpips_available()
     assert not ok

@@ -226,7 +226,7 @@ def _eval_problem(ev: dict) -> str | None:
     """What is wrong with an eval.json, or None: its seal where it has one (files written
     before the seal are read without), its keys, and every number that follows from its
     rollouts, so that an edited digit or a misspelt key is refused, never reported."""
-    from tacimag.evaluation.rollout import wilson_interval
+    from tacimag.evaluation.rollout import summarise_rollouts
 
     if JSON_SEAL in ev and (problem := seal_problem(ev)):
         return problem
@@ -284,37 +284,32 @@ def _eval_problem(ev: dict) -> str | None:
         return (f"n_rollouts {ev['n_rollouts']} is not the {n} rollouts, one per checkpoint "
                 f"and init ({len(checkpoints)} x {inits})")
 
-    def rate(rows: list[dict], hit) -> float:
-        return sum(hit(r) for r in rows) / len(rows)
-
-    hits = sum(r["success"] for r in rollouts)
+    # the derived numbers, recomputed as evaluate computes them
+    want = summarise_rollouts(rollouts, checkpoints)
+    hits = want["successes"]
     if ev["successes"] != hits:
         return f"successes {ev['successes']} is not the {hits} successful rollouts"
-    if ev["success_rate"] != hits / n:
+    if ev["success_rate"] != want["success_rate"]:
         return f"success_rate {ev['success_rate']!r} is not successes / n_rollouts ({hits}/{n})"
-    if not _is_interval(ev["wilson95"], wilson_interval(hits, n)):
+    if not _is_interval(ev["wilson95"], want["wilson95"]):
         return f"wilson95 {ev['wilson95']!r} is not the Wilson interval of {hits}/{n}"
     per = ev["per_checkpoint"]
-    by_checkpoint = {c: [r for r in rollouts if r["checkpoint"] == c] for c in checkpoints}
     if not (isinstance(per, dict) and set(per) == set(checkpoints)):
         return "per_checkpoint does not name each checkpoint"
-    for c, rows in by_checkpoint.items():
-        if per[c] != rate(rows, lambda r: r["success"]):
+    for c in checkpoints:
+        if per[c] != want["per_checkpoint"][c]:
             return f"per_checkpoint[{c!r}] {per[c]!r} is not its rollouts' success rate"
     for name, m in milestones.items():
-        reached = sum(r["milestones"][name] for r in rollouts)
-        if (m["successes"] != reached or m["rate"] != reached / n
-                or not _is_interval(m["wilson95"], wilson_interval(reached, n))):
-            return f"milestones[{name!r}] is not what its {reached}/{n} rollouts give"
+        w = want["milestones"][name]
+        if (m["successes"] != w["successes"] or m["rate"] != w["rate"]
+                or not _is_interval(m["wilson95"], w["wilson95"])):
+            return f"milestones[{name!r}] is not what its {w['successes']}/{n} rollouts give"
     per_milestones = ev.get("per_checkpoint_milestones", {})
     if with_milestones and not (isinstance(per_milestones, dict)
                                 and set(per_milestones) == set(checkpoints)):
         return "per_checkpoint_milestones does not name each checkpoint"
     for c, got in per_milestones.items():
-        rows = by_checkpoint[c]
-        want = {name: rate(rows, lambda r, name=name: r["milestones"][name])
-                for name in milestones}
-        if got != want:
+        if got != want["per_checkpoint_milestones"][c]:
             return f"per_checkpoint_milestones[{c!r}] is not its rollouts' milestone rates"
     return None
 

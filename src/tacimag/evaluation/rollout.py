@@ -136,34 +136,46 @@ def evaluate_policy(run_dir: str, checkpoints: int = 10, inits: int = 50, worker
             write_frames(r["frames"], path, fps=20, overwrite=True)
             video_files.append(str(path))
         r.pop("frames")
-    n_success = sum(r["success"] for r in results)
-    low, high = wilson_interval(n_success, len(results))
-    per_checkpoint, per_checkpoint_milestones = {}, {}
-    for w in chosen:
-        name = w.parent.name
-        mine = [r for r in results if r["checkpoint"] == name]
-        per_checkpoint[name] = sum(r["success"] for r in mine) / len(mine)
-        per_checkpoint_milestones[name] = {
-            k: sum(r["milestones"][k] for r in mine) / len(mine) for k in mine[0]["milestones"]}
-    milestones = {}
-    for key in results[0]["milestones"] if results else ():
-        hits = sum(r["milestones"][key] for r in results)
-        milestones[key] = {"successes": hits, "rate": hits / len(results),
-                           "wilson95": list(wilson_interval(hits, len(results)))}
     report = {
         "run": str(Path(run_dir).resolve()), "task": task, "tactile": meta["tactile"],
         "checkpoints": [w.parent.name for w in chosen], "inits": inits,
         "init_seeds": [INIT_SEED_BASE + i for i in range(inits)],
-        "n_rollouts": len(results), "successes": n_success,
-        "success_rate": n_success / len(results), "wilson95": [low, high],
-        "per_checkpoint": per_checkpoint, "milestones": milestones,
-        "per_checkpoint_milestones": per_checkpoint_milestones, "rollouts": results,
+        **summarise_rollouts(results, [w.parent.name for w in chosen]), "rollouts": results,
         "videos": video_files,
         "duration_s": time.time() - started,
     }
     # sealed: the report refuses a file whose numbers were edited or damaged since
     write_json(sealed(report), Path(out or run_dir) / "eval.json")
     return report
+
+
+def summarise_rollouts(rollouts: list[dict], checkpoints: list[str]) -> dict:
+    """The numbers of an ``eval.json`` that follow from its rollouts.
+
+    rollouts: dicts with ``checkpoint``, ``success`` and ``milestones`` (name ->
+    bool; absent in files written before milestones). Returns ``n_rollouts``,
+    ``successes``, ``success_rate``, ``wilson95``, ``per_checkpoint`` (name ->
+    rate), ``milestones`` (name -> successes, rate, wilson95) and
+    ``per_checkpoint_milestones`` (name -> milestone -> rate). The report
+    recomputes them to check a file it reads.
+    """
+    n = len(rollouts)
+    hits = sum(r["success"] for r in rollouts)
+    names = list(rollouts[0].get("milestones", {})) if rollouts else []
+    per_checkpoint, per_checkpoint_milestones = {}, {}
+    for name in checkpoints:
+        mine = [r for r in rollouts if r["checkpoint"] == name]
+        per_checkpoint[name] = sum(r["success"] for r in mine) / len(mine)
+        per_checkpoint_milestones[name] = {
+            k: sum(r["milestones"][k] for r in mine) / len(mine) for k in names}
+    milestones = {}
+    for key in names:
+        reached = sum(r["milestones"][key] for r in rollouts)
+        milestones[key] = {"successes": reached, "rate": reached / n,
+                           "wilson95": list(wilson_interval(reached, n))}
+    return {"n_rollouts": n, "successes": hits, "success_rate": hits / n,
+            "wilson95": list(wilson_interval(hits, n)), "per_checkpoint": per_checkpoint,
+            "milestones": milestones, "per_checkpoint_milestones": per_checkpoint_milestones}
 
 
 def format_eval(report: dict) -> str:
