@@ -39,9 +39,26 @@ def _sim_overrides(args) -> dict:
     return out
 
 
-def cmd_collect(args) -> int:
+def _episode_bar(total: int | None, desc: str):
+    """A progress callback whose bar opens at the first episode: a refusal prints only
+    its own line. Returns (callback, close)."""
     from tqdm import tqdm
 
+    bars = []
+
+    def progress(n: int) -> None:
+        if not bars:
+            bars.append(tqdm(total=total, desc=desc, unit="ep"))
+        bars[0].update(n)
+
+    def close() -> None:
+        for bar in bars:
+            bar.close()
+
+    return progress, close
+
+
+def cmd_collect(args) -> int:
     from tacimag.data.collect import check_collect_args, collect, expert_success_rate
     from tacimag.data.store import DatasetError
 
@@ -62,21 +79,14 @@ def cmd_collect(args) -> int:
             total = max(0, total - len(EpisodeStore.open(args.out)))
         except DatasetError:
             pass  # e.g. killed while being created: collect() continues it or refuses it
-    bars = []  # opened at the first stored episode: a refusal prints only its own line
-
-    def progress(n: int) -> None:
-        if not bars:
-            bars.append(tqdm(total=total, desc=f"collect {args.task}", unit="ep"))
-        bars[0].update(n)
-
+    progress, close = _episode_bar(total, f"collect {args.task}")
     try:
         store = collect(args.task, args.episodes, args.out, seed=args.seed,
                         workers=args.workers, mode=mode, preset=args.preset,
                         keep_failures=args.keep_failures, progress=progress,
                         **_sim_overrides(args))
     finally:
-        for bar in bars:
-            bar.close()
+        close()
     rate = expert_success_rate(store)
     rate_text = f", expert success {rate:.0%}" if rate is not None else ""
     print(f"wrote {len(store)} episodes, {store.n_steps} steps to {args.out}{rate_text}")
@@ -121,6 +131,43 @@ def cmd_render(args) -> int:
         extra = {f"imagined {key.replace('tactile_', '')}": model.imagine_dataset(episode)[:, 0]}
     out = render_episode(episode, args.out, fps=args.fps, overwrite=args.overwrite, extra=extra)
     print(f"wrote {out}")
+    return 0
+
+
+def cmd_export(args) -> int:
+    from tacimag.data import EpisodeStore
+    from tacimag.data.lerobot import export_lerobot
+
+    total = len(EpisodeStore.open(args.data))
+    progress, close = _episode_bar(total, "export lerobot")
+    try:
+        info = export_lerobot(args.data, args.out, videos=args.videos, progress=progress)
+    finally:
+        close()
+    cameras = "videos" if args.videos else "images"
+    print(f"wrote {info['total_episodes']} episodes, {info['total_frames']} frames to "
+          f"{args.out} (LeRobot {info['codebase_version']}, {info['fps']} fps, cameras as "
+          f"{cameras})")
+    return 0
+
+
+def cmd_import(args) -> int:
+    if args.format == "manifeel":
+        from tacimag.data.manifeel import import_manifeel as importer
+    else:
+        from tacimag.data.lerobot import import_lerobot as importer
+    progress, close = _episode_bar(None, f"import {args.format}")
+    try:
+        store = importer(args.src, args.out, task=args.task, camera=args.camera,
+                         overwrite=args.overwrite, progress=progress)
+    finally:
+        close()
+    attrs = store.attrs
+    skipped = (attrs.get("manifeel") or {}).get("skipped_keys")
+    note = f"; not imported: {', '.join(skipped)}" if skipped else ""
+    print(f"wrote {len(store)} episodes, {store.n_steps} steps to {args.out} "
+          f"(task {attrs['task']!r}, camera {attrs.get('camera')!r}, "
+          f"{attrs.get('control_hz')} Hz){note}")
     return 0
 
 
@@ -327,6 +374,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--verify", action="store_true",
                    help="read and check every chunk (against its recorded CRC-32)")
     p.set_defaults(func=cmd_info)
+
+    p = sub.add_parser("export", help="write a dataset in another format (LeRobot v3.0)")
+    p.add_argument("data", help="tacimag store to export")
+    p.add_argument("--format", required=True, choices=["lerobot"])
+    p.add_argument("--out", required=True, help="new dataset folder (must not exist)")
+    p.add_argument("--videos", action="store_true",
+                   help="cameras as H.264 mp4 videos (lossy) instead of PNG frames")
+    p.set_defaults(func=cmd_export)
+
+    p = sub.add_parser("import", help="read a LeRobot v3.0 dataset or a ManiFeel replay buffer "
+                                      "into a tacimag store")
+    p.add_argument("src", metavar="DIR", help="dataset folder to import")
+    p.add_argument("--format", required=True, choices=["lerobot", "manifeel"])
+    p.add_argument("--out", required=True, help="tacimag store to write (e.g. data/usb.zarr)")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace an existing tacimag store at --out (once the new one is done)")
+    p.add_argument("--task", help="the store's task name (default: the source's)")
+    p.add_argument("--camera", help="camera that training conditions on by default, e.g. "
+                                    "wrist or front (default: the source's, else wrist)")
+    p.set_defaults(func=cmd_import)
 
     p = sub.add_parser("render", help="render an episode: cameras, TacRGB and TacFF side by side")
     p.add_argument("path")

@@ -332,8 +332,8 @@ class _VideoWriter:
 
     def add_episode(self, frames: np.ndarray) -> dict[str, Any]:
         started = self.writer is not None
-        if started:
-            self.files.bytes = self.path.stat().st_size
+        if started:  # ffmpeg writes the file as it goes (and creates it late)
+            self.files.bytes = self.path.stat().st_size if self.path.exists() else 0
         if self.files.next_episode(started):
             self.close()
             self._open()

@@ -102,6 +102,7 @@ def evaluate_policy(run_dir: str, checkpoints: int = 10, inits: int = 50, worker
     from tacimag.models.checkpoint import CheckpointError, write_json
     from tacimag.models.validation import check_int
     from tacimag.policy.pretrained import policy_checkpoints, read_policy_config
+    from tacimag.sim.tasks import TASKS
 
     for name, value, least in (("checkpoints", checkpoints, 1), ("inits", inits, 1),
                                ("workers", workers, 1), ("videos", videos, 0)):
@@ -113,6 +114,12 @@ def evaluate_policy(run_dir: str, checkpoints: int = 10, inits: int = 50, worker
     chosen = kept[-checkpoints:]
     data_attrs = EpisodeStore.open(meta["data"]["path"]).attrs
     task = data_attrs["task"]
+    source = data_attrs.get("source", "tacimag.sim")
+    if source != "tacimag.sim" or task not in TASKS:
+        # e.g. a store imported from ManiFeel: its scenes are not in the simulator
+        raise ValueError(f"{run_dir}: the policy was trained on {source} data of task "
+                         f"{task!r}; closed-loop evaluation runs the simulator's tasks "
+                         f"({', '.join(sorted(TASKS))}) on data it collected")
     sim_config = data_attrs.get("sim_config", {})
     overrides = {k: sim_config[k] for k in ("camera_height", "camera_width", "tactile_height",
                                             "tactile_width", "sensor_side", "calibration")
