@@ -139,8 +139,8 @@ def test_right_finger_only_data_is_the_primary_sensor(tmp_path, data):
     assert store.attrs["sensor"]["side"] == "right" and store.attrs["camera"] == "front"
 
 
-@pytest.mark.slow  # ~15 s on 2 cores: three trainings at ManiFeel's image sizes
-def test_stage_1_and_stage_2_train_on_an_imported_store(imported, tmp_path):
+@pytest.mark.slow  # 13-22 s on 2 cores: three trainings at ManiFeel's image sizes
+def test_stage_1_and_stage_2_train_on_an_imported_store(imported, tmp_path, capsys):
     from tacimag.imagination.config import ImaginationConfig
     from tacimag.imagination.train import train_imagination
     from tacimag.policy.config import PolicyConfig
@@ -158,6 +158,9 @@ def test_stage_1_and_stage_2_train_on_an_imported_store(imported, tmp_path):
                                 tactile_image_size=(24, 32))
     run = train_policy(str(imported), str(tmp_path / "policy"), config, progress=False)
     assert load_policy(run).spec.task == "usb_insertion"
+    # ManiFeel's scenes are not in the simulator: closed-loop evaluation says so
+    refused(capsys, ["evaluate", "--run", str(run), "--inits", "1", "--checkpoints", "1"],
+            "closed-loop evaluation runs the simulator's tasks", tmp_path)
 
 
 def _without(data, *keys):
@@ -197,12 +200,19 @@ def test_not_a_replay_buffer_is_refused(tmp_path, capsys, imported):
             "--camera 'top'", tmp_path)
 
 
-def test_evaluate_refuses_a_policy_trained_on_manifeel_data(imported, tmp_path, capsys):
-    from tacimag.policy.config import PolicyConfig
-    from tacimag.policy.train import train_policy
+def test_an_imported_store_goes_through_lerobot_and_back(tmp_path, data):
+    from tacimag.data.lerobot import export_lerobot, import_lerobot
 
-    config = PolicyConfig.quick("vision", down_dims=(16, 32), horizon=8, steps=1, batch_size=2,
-                                val_every=1, checkpoint_every=1, warmup_steps=1)
-    run = train_policy(str(imported), str(tmp_path / "run"), config, progress=False)
-    refused(capsys, ["evaluate", "--run", str(run), "--inits", "1", "--checkpoints", "1"],
-            "closed-loop evaluation runs the simulator's tasks", tmp_path)
+    keys = ("side", "right_tactile_camera_taxim", "tactile_force_field_right",
+            "left_tactile_camera_taxim", "state", "action")
+    src = write_replay_buffer(tmp_path / "sorting.zarr", {k: data[k] for k in keys})
+    store = import_manifeel(src, tmp_path / "sorting-tacimag.zarr")
+    info = export_lerobot(store.path, tmp_path / "lerobot")
+    assert info["fps"] == 15
+    assert info["features"]["observation.images.tactile_rgb_left"]["dtype"] == "image"
+    back = import_lerobot(tmp_path / "lerobot", tmp_path / "back.zarr")
+    assert back.keys() == store.keys()
+    for key in store.keys():
+        np.testing.assert_array_equal(back.get(key)[:], store.get(key)[:], err_msg=key)
+    assert back.attrs["tactile_ff_unit"] == FORCE_FIELD_UNIT
+    assert back.attrs["sensor"] == store.attrs["sensor"]

@@ -22,9 +22,9 @@ install beside tacimag's CPU torch). How tacimag keys map onto LeRobot features:
 
 * ``rgb_<cam>`` -> ``observation.images.<cam>``: dtype ``image`` (PNG in the parquet
   rows, lossless) or, with ``videos=True``, ``video`` (H.264 mp4, lossy);
-* ``tactile_rgb`` (``_right``) -> ``observation.images.tactile_rgb`` (``_right``):
+* ``tactile_rgb`` (``_right``, ``_left``) -> ``observation.images.tactile_rgb`` (...):
   always ``image``, lossless;
-* ``tactile_ff`` (``_right``) -> ``observation.tactile_ff`` (``_right``): float32
+* ``tactile_ff`` (``_right``, ``_left``) -> ``observation.tactile_ff`` (...): float32
   (10, 14, 3), channels [normal, shear_x, shear_y], newtons;
 * ``ee_pos ++ ee_quat ++ gripper`` -> ``observation.state`` (names x, y, z, qw, qx, qy,
   qz, gripper; the parts the store has);
@@ -169,14 +169,15 @@ def _plan_export(keys: dict[str, dict], videos: bool, path: str) -> list[_Featur
                                      "even sizes; export it without --videos")
         add(_Feature(f"observation.images.{key[4:]}", kind, kind, shape, [(key, 0)],
                      list(IMAGE_NAMES)))
-    for key in ("tactile_rgb", "tactile_rgb_right"):
-        if key in keys:
-            add(_Feature(f"observation.images.{key}", "image", "image",
-                         tuple(keys[key]["shape"]), [(key, 0)], list(IMAGE_NAMES)))
-    for key in ("tactile_ff", "tactile_ff_right"):
-        if key in keys:
-            add(_Feature(f"observation.{key}", "array", "float32", tuple(keys[key]["shape"]),
-                         [(key, 0)], ["rows", "columns", "normal_shear_x_shear_y"]))
+    for key in sorted(keys):  # tactile_rgb, tactile_rgb_right (or _left: a ManiFeel import)
+        shape, dtype = tuple(keys[key]["shape"]), keys[key]["dtype"]
+        if key.startswith("tactile_rgb") and dtype == "uint8" and len(shape) == 3 \
+                and shape[2] == 3:
+            add(_Feature(f"observation.images.{key}", "image", "image", shape, [(key, 0)],
+                         list(IMAGE_NAMES)))
+        elif key.startswith("tactile_ff") and dtype == "float32" and len(shape) == 3:
+            add(_Feature(f"observation.{key}", "array", "float32", shape, [(key, 0)],
+                         ["rows", "columns", "normal_shear_x_shear_y"]))
     state_parts = [(key, len(names)) for key, names in STATE_PARTS if key in keys]
     if state_parts:
         names = [n for key, names in STATE_PARTS if key in keys for n in names]
