@@ -797,6 +797,11 @@ def _import_episodes(source: _Source) -> Iterator[tuple[dict[str, np.ndarray], d
                 what = f"feature {feature.name!r} (episode {e})"
                 if feature.kind == "video":
                     key = f"videos/{feature.name}"
+                    lost = [f"{key}/{c}" for c in ("chunk_index", "file_index", "from_timestamp")
+                            if ep.get(f"{key}/{c}") is None]
+                    if lost:
+                        raise DatasetError(path, f"meta/episodes has no {', '.join(lost)} for "
+                                                 f"episode {e}")
                     where = (feature.name, int(ep[f"{key}/chunk_index"]),
                              int(ep[f"{key}/file_index"]))
                     if where not in readers:
