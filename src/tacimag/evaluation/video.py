@@ -22,6 +22,7 @@ right (towards increasing column), +y down (towards increasing row); pass
 Public API
 ----------
 force_field_image(tactile_ff, height, width, max_force=None) -> (height, width, 3) uint8
+shear_arrows(tactile_ff, max_force) -> (row, col, vectors)   arrows in cell pitches
 compose_frame(step, panel_height=192, ...) -> (H, W, 3) uint8, H and W even
 write_frames(frames, out, fps=20, overwrite=False) -> Path   (.mp4, .gif, PNG folder)
 render_episode(episode, out, fps=20, ...) -> Path
@@ -47,6 +48,7 @@ __all__ = [
     "compose_frame",
     "force_field_image",
     "render_episode",
+    "shear_arrows",
     "write_frames",
 ]
 
@@ -120,6 +122,45 @@ def _ff_scale(ff: np.ndarray) -> float:
     return max(normal, shear)
 
 
+def shear_arrows(
+    tactile_ff: np.ndarray,
+    max_force: float,
+    *,
+    arrow_scale: float = 2.0,
+    y_down: bool = True,
+    min_length: float = 0.0,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The shear arrows of a force field, in cell pitches: what every drawing of TacFF shows.
+
+    ``tactile_ff`` is ``(rows, cols, 3)`` newtons (non-finite values read as
+    zero). A shear equal to ``max_force`` [N] (> 0) is an arrow of
+    ``arrow_scale`` pitches, clipped at 1.5x that. Cells whose normal force and
+    shear are both below ``REL_NEGLIGIBLE * max_force`` get none, nor do
+    arrows shorter than ``min_length`` pitches. ``y_down``: positive shear y
+    points towards increasing row.
+
+    Returns ``(row, col, vectors)``: the cells' indices ``(n,)`` and their
+    arrows ``(n, 2)`` as (along columns, along rows), in pitches, starting at
+    the cell centre.
+    """
+    ff = np.nan_to_num(_check_ff(tactile_ff), nan=0.0, posinf=0.0, neginf=0.0)
+    scale = float(max_force)
+    if not np.isfinite(scale) or scale <= ABS_NEGLIGIBLE:
+        empty = np.zeros(0, np.int64)
+        return empty, empty, np.zeros((0, 2), np.float32)
+    normal = np.clip(ff[..., 0], 0.0, None)
+    sx = ff[..., 1]
+    sy = ff[..., 2] if y_down else -ff[..., 2]
+    mag = np.sqrt(sx * sx + sy * sy)
+    thresh = max(REL_NEGLIGIBLE * scale, ABS_NEGLIGIBLE)
+    length = np.minimum(mag * (arrow_scale / scale), 1.5 * arrow_scale)
+    draw = ((normal > thresh) | (mag > thresh)) & (length >= min_length) & (length > 0)
+    r_idx, c_idx = np.nonzero(draw)
+    f = length[r_idx, c_idx] / np.maximum(mag[r_idx, c_idx], 1e-30)
+    vectors = np.stack([sx[r_idx, c_idx] * f, sy[r_idx, c_idx] * f], axis=1)
+    return r_idx, c_idx, vectors.astype(np.float32)
+
+
 def force_field_image(
     tactile_ff: np.ndarray,
     height: int,
@@ -189,28 +230,20 @@ def force_field_image(
     img = np.ascontiguousarray(img)
 
     # Shear arrows from the centre of every non-negligible cell.
-    sx = ff[..., 1]
-    sy = ff[..., 2] if y_down else -ff[..., 2]
-    mag = np.sqrt(sx * sx + sy * sy)
-    thresh = max(REL_NEGLIGIBLE * scale, ABS_NEGLIGIBLE)
     cell_h, cell_w = height / rows, width / cols
     pitch = min(cell_h, cell_w)
-    px_per_n = arrow_scale * pitch / scale
-    length = np.minimum(mag * px_per_n, 1.5 * arrow_scale * pitch)
     # Shorter arrows would render as dots.
-    draw = ((normal > thresh) | (mag > thresh)) & (length >= MIN_ARROW_PX)
-    if np.any(draw):
+    r_idx, c_idx, vectors = shear_arrows(ff, scale, arrow_scale=arrow_scale, y_down=y_down,
+                                         min_length=MIN_ARROW_PX / pitch)
+    if len(r_idx):
         shift = 4  # sub-pixel precision: coordinates are in 1/16 px
         one = 1 << shift
         thickness = max(1, round(pitch / 12))
-        r_idx, c_idx = np.nonzero(draw)
         # Cell centres in cv2 coordinates (integer = pixel centre, hence -0.5).
         x0 = (c_idx + 0.5) * cell_w - 0.5
         y0 = (r_idx + 0.5) * cell_h - 0.5
-        m = mag[r_idx, c_idx]
-        f = length[r_idx, c_idx] / np.maximum(m, 1e-30)
-        x1 = x0 + sx[r_idx, c_idx] * f
-        y1 = y0 + sy[r_idx, c_idx] * f
+        x1 = x0 + vectors[:, 0] * pitch
+        y1 = y0 + vectors[:, 1] * pitch
         pts = np.round(np.stack([x0, y0, x1, y1], axis=1) * one).astype(np.int64).tolist()
         for ax0, ay0, ax1, ay1 in pts:
             cv2.arrowedLine(
