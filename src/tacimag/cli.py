@@ -100,25 +100,27 @@ def cmd_info(args) -> int:
     return 0
 
 
+def check_episode_index(store, episode: int) -> None:
+    """``--episode`` names one of the store's episodes (ValueError if not)."""
+    if len(store) == 0:
+        raise ValueError(f"{store.path} holds no episodes")
+    if not 0 <= episode < len(store):
+        raise ValueError(f"{store.path} has episodes 0..{len(store) - 1}; got --episode {episode}")
+
+
 def cmd_render(args) -> int:
     from tacimag.data import EpisodeStore
     from tacimag.evaluation.video import render_episode
 
     store = EpisodeStore.open(args.path)
-    if not 0 <= args.episode < len(store):
-        raise ValueError(
-            f"{args.path} has episodes 0..{len(store) - 1}; got --episode {args.episode}"
-        )
+    check_episode_index(store, args.episode)
     episode = store.episode(args.episode)
     extra = None
     if args.imagination:
-        from tacimag.evaluation.fidelity import check_model_matches_data
-        from tacimag.imagination.pretrained import load_pretrained
+        from tacimag.evaluation.fidelity import imagine_episode
 
-        model = load_pretrained(args.imagination)
-        check_model_matches_data(model, store)
-        key = model.spec.target_key
-        extra = {f"imagined {key.replace('tactile_', '')}": model.imagine_dataset(episode)[:, 0]}
+        key, imagined = imagine_episode(args.imagination, store, episode)
+        extra = {f"imagined {key.replace('tactile_', '')}": imagined}
     out = render_episode(episode, args.out, fps=args.fps, overwrite=args.overwrite, extra=extra)
     print(f"wrote {out}")
     return 0

@@ -53,6 +53,21 @@ def check_model_matches_data(model: TactileImagination, store: EpisodeStore) -> 
         )
 
 
+def imagine_episode(model_folder: str | Path, store: EpisodeStore, episode: dict
+                    ) -> tuple[str, np.ndarray]:
+    """One sample of an imagination model's tactile for every step of ``episode``.
+
+    ``episode`` is ``store.episode(i)``; the model is refused (CheckpointError)
+    when ``store`` lacks a key it needs or holds other shapes than it was fitted
+    on. Returns the dataset key it imagines (``tactile_ff`` or ``tactile_rgb``)
+    and the imagined ``(T, *shape)`` array in dataset units (TacFF float32
+    newtons, TacRGB uint8); DDIM from seeded noise, so reruns agree.
+    """
+    model = load_pretrained(model_folder)
+    check_model_matches_data(model, store)
+    return model.spec.target_key, model.imagine_dataset(episode)[:, 0]
+
+
 def _episodes_of_split(meta: dict, store: EpisodeStore, split: str) -> list[int]:
     data = meta.get("data", {})
     train_ids, val_ids = data.get("train_episodes"), data.get("val_episodes")

@@ -24,7 +24,7 @@ from tacimag.models.checkpoint import (
     write_folder_config,
     write_tensors,
 )
-from tacimag.policy.config import PolicyConfig
+from tacimag.policy.config import TACTILE_CONFIGS, PolicyConfig
 from tacimag.policy.model import DiffusionPolicy, PolicySpec
 from tacimag.policy.tactile import ImaginedTactile, RealTactile, TactileSource
 
@@ -62,6 +62,28 @@ def read_policy_config(run_dir: str | Path) -> dict:
     return read_folder_config(run_dir, KIND, FORMAT_VERSION, "policy run")
 
 
+def run_imagination(run_dir: str | Path, meta: dict) -> Path | None:
+    """The imagination model folder an ``*_imag`` run was trained with; None for other runs.
+
+    ``meta`` is :func:`read_policy_config` of ``run_dir``. Refuses (CheckpointError)
+    a model that is missing or whose weights changed since the policy was trained.
+    """
+    tactile = meta.get("config", {}).get("tactile")
+    if TACTILE_CONFIGS.get(tactile, (None, None))[1] != "imagined":
+        return None
+    imagination = meta.get("imagination")
+    if not imagination:
+        raise CheckpointError(f"{run_dir}: an imagined-tactile policy without its model")
+    weights_file = Path(imagination["path"]) / "model.safetensors"
+    if not weights_file.is_file():
+        raise CheckpointError(f"{run_dir}: its imagination model {imagination['path']} "
+                              "is missing")
+    if file_sha256(weights_file) != imagination["sha256"]:
+        raise CheckpointError(f"{run_dir}: the imagination model at {imagination['path']} "
+                              "changed since this policy was trained")
+    return Path(imagination["path"])
+
+
 def policy_checkpoints(run_dir: str | Path) -> list[Path]:
     """Weights files of the kept checkpoints, oldest first."""
     return sorted(Path(run_dir).glob("checkpoints/step_*/policy.safetensors"))
@@ -76,18 +98,8 @@ def load_policy(run_dir: str | Path, weights: str | Path | None = None) -> Diffu
         spec = PolicySpec.from_dict(meta["spec"])
     except (KeyError, TypeError, ValueError) as exc:
         raise CheckpointError(f"{run_dir}/config.json: malformed ({exc})") from None
-    imagination = meta.get("imagination")
-    if config.source == "imagined":
-        if not imagination:
-            raise CheckpointError(f"{run_dir}: an imagined-tactile policy without its model")
-        weights_file = Path(imagination["path"]) / "model.safetensors"
-        if not weights_file.is_file():
-            raise CheckpointError(f"{run_dir}: its imagination model {imagination['path']} "
-                                  "is missing")
-        if file_sha256(weights_file) != imagination["sha256"]:
-            raise CheckpointError(f"{run_dir}: the imagination model at {imagination['path']} "
-                                  "changed since this policy was trained")
-    source = make_tactile_source(config, imagination["path"] if imagination else None)
+    imagination = run_imagination(run_dir, meta) if config.source == "imagined" else None
+    source = make_tactile_source(config, str(imagination) if imagination else None)
     policy = DiffusionPolicy(config, spec, source)
     path = Path(weights) if weights else run_dir / "policy.safetensors"
     load_module_state(policy, read_tensors(path), "", str(path))
