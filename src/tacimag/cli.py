@@ -126,6 +126,22 @@ def cmd_render(args) -> int:
     return 0
 
 
+def cmd_view(args) -> int:
+    from tacimag.evaluation.viewer import resolve_source, view_episode
+
+    source = resolve_source(args.path, args.imagination)
+    for note in source.notes:
+        print(f"view: {note}")
+    result = view_episode(source, args.episode, save=args.save, overwrite=args.overwrite)
+    if result.saved is None:
+        print(f"sent {result.steps} steps to the rerun viewer")
+    else:
+        why = "" if args.save else "no display, so "
+        print(f"{why}wrote {result.saved} ({result.steps} steps); open it with: "
+              f"rerun {result.saved}")
+    return 0
+
+
 def cmd_bench(args) -> int:
     if args.what == "sim":
         from tacimag.sim.bench import bench_sim, format_bench_sim
@@ -339,6 +355,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--imagination", metavar="MODEL",
                    help="also show this imagination model's tactile beside the real one")
     p.set_defaults(func=cmd_render)
+
+    p = sub.add_parser("view", help="an episode in the rerun viewer: cameras, TacRGB, TacFF, "
+                                    "proprioception, actions (and imagined touch) on one "
+                                    "timeline")
+    p.add_argument("path", metavar="DATA|RUN",
+                   help="a dataset, a policy run (its dataset) or an imagination model")
+    p.add_argument("--episode", type=int, default=0)
+    p.add_argument("--imagination", metavar="MODEL",
+                   help="also show this imagination model's tactile beside the real one "
+                        "(default for an *_imag run: the model it was trained with)")
+    p.add_argument("--save", metavar="FILE.rrd",
+                   help="write the recording to this file instead of spawning the viewer "
+                        "(without a display: <dataset>_episode<N>.rrd here)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing FILE.rrd")
+    p.set_defaults(func=cmd_view)
 
     p = sub.add_parser("train-imagination", help="train a stage-1 tactile imagination model")
     p.add_argument("--data", required=True)
