@@ -160,11 +160,12 @@ def test_with_a_display_it_spawns_the_viewer(data, tmp_path, capsys, monkeypatch
     """The spawn branch, with rerun's spawn replaced by a file sink (no window in CI)."""
     spawned = tmp_path / "spawned.rrd"
 
-    def spawn(self, *, default_blueprint=None, **_):
-        self.save(spawned, default_blueprint=default_blueprint)
+    def spawn(*, recording, default_blueprint=None, executable_path=None, **_):
+        assert executable_path is None or Path(executable_path).is_file()
+        recording.save(spawned, default_blueprint=default_blueprint)
 
     monkeypatch.setenv("DISPLAY", ":0")
-    monkeypatch.setattr(rr.RecordingStream, "spawn", spawn)
+    monkeypatch.setattr(rr, "spawn", spawn)
     monkeypatch.chdir(tmp_path)
     code, stdout, err = run_view(capsys, data, "--episode", "3")
     assert code == 0, err
@@ -234,3 +235,18 @@ def test_bad_input_is_refused_in_one_line(data, model, tmp_path, capsys):
     refused(capsys, [data, "--save", out], "already exists; pass --overwrite", tmp_path)
     assert out.read_bytes() == b"mine"
     assert not [p for p in os.listdir(tmp_path) if p.endswith(".partial.rrd")]
+
+
+def test_render_draws_the_same_imagined_tactile_as_a_panel(data, model, tmp_path, capsys):
+    """``render --imagination`` goes through the same imagine_episode as the viewer."""
+    import cv2
+
+    widths = {}
+    for name, extra in (("real", []), ("imagined", ["--imagination", str(model)])):
+        folder = tmp_path / name
+        assert main(["render", str(data), "--episode", "1", "--out", f"{folder}/", *extra]) == 0
+        frames = sorted(folder.glob("frame_*.png"))
+        assert len(frames) == T
+        widths[name] = cv2.imread(str(frames[0])).shape[1]
+    capsys.readouterr()
+    assert widths["imagined"] > widths["real"]  # one more force-field panel

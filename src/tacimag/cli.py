@@ -127,7 +127,7 @@ def cmd_render(args) -> int:
 
 
 def cmd_view(args) -> int:
-    from tacimag.evaluation.viewer import resolve_source, view_episode
+    from tacimag.evaluation.viewer import resolve_source, view_episode, viewer_executable
 
     source = resolve_source(args.path, args.imagination)
     for note in source.notes:
@@ -138,7 +138,7 @@ def cmd_view(args) -> int:
     else:
         why = "" if args.save else "no display, so "
         print(f"{why}wrote {result.saved} ({result.steps} steps); open it with: "
-              f"rerun {result.saved}")
+              f"{viewer_executable() or 'rerun'} {result.saved}")
     return 0
 
 

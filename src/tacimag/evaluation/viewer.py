@@ -45,7 +45,9 @@ from tacimag.evaluation.video import ARROW_COLOR, COLORMAP, shear_arrows
 APPLICATION_ID = "tacimag"
 
 #: Radius of a shear arrow, in taxels.
-ARROW_RADIUS = 0.04
+ARROW_RADIUS = 0.06
+#: Shorter arrows (in taxels) are left out: their heads would cover the taxel as dots.
+MIN_ARROW_TAXELS = 0.15
 
 # dataset key -> entity path of an image or a force field
 _CAMERAS = {"rgb_front": "camera/front", "rgb_wrist": "camera/wrist"}
@@ -133,6 +135,14 @@ def has_display() -> bool:
     return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
 
 
+def viewer_executable() -> str | None:
+    """The ``rerun`` command installed beside this Python (rerun-sdk's viewer), so that
+    ``.venv/bin/tacimag`` finds it without an activated environment; None: search PATH."""
+    name = "rerun.exe" if sys.platform == "win32" else "rerun"
+    found = Path(sys.executable).parent / name
+    return str(found) if found.is_file() else None
+
+
 def default_save_path(data: str | os.PathLike, episode: int) -> Path:
     """``<dataset name>_episode<N>.rrd`` in the working folder."""
     return Path(f"{Path(data).stem}_episode{episode}.rrd")
@@ -185,7 +195,7 @@ def _log_force_field(rec, rr, entity: str, ff: np.ndarray, scale: float) -> None
     rec.log(f"{entity}/normal", rr.DepthImage(normal, meter=1.0, colormap=COLORMAP,
                                               depth_range=(0.0, scale),
                                               magnification_filter="Nearest"))
-    rows, cols, vectors = shear_arrows(ff, scale)
+    rows, cols, vectors = shear_arrows(ff, scale, min_length=MIN_ARROW_TAXELS)
     # image coordinates: pixel (c, r) covers [c, c+1] x [r, r+1]
     origins = np.stack([cols + 0.5, rows + 0.5], axis=1).astype(np.float32)
     # an empty batch clears the previous step's arrows
@@ -271,7 +281,8 @@ def log_episode(rec, layout: EpisodeLayout, control_hz: float | None = None) -> 
 
 
 def blueprint(layout: EpisodeLayout):
-    """The images in a row (real beside imagined), the time series in a row below."""
+    """The images in a row (real beside imagined), the time series and the description in a
+    row below."""
     import rerun.blueprint as rrb
 
     order = ["camera/front", "camera/wrist", "tactile/rgb", "imagined/rgb", "tactile/ff",
@@ -282,8 +293,9 @@ def blueprint(layout: EpisodeLayout):
              if p in layout.series]
     if any(p.startswith("force/") for p in layout.series):
         plots.append(rrb.TimeSeriesView(origin="force", name="net force (N)"))
+    plots.append(rrb.TextDocumentView(origin="about", name="about"))
     rows = [rrb.Horizontal(*views) for views in (images, plots) if views]
-    return rrb.Blueprint(rrb.Vertical(*rows), rrb.TextDocumentView(origin="about"),
+    return rrb.Blueprint(rrb.Vertical(*rows, row_shares=[3, 2][: len(rows)]),
                          collapse_panels=False)
 
 
@@ -354,7 +366,8 @@ def view_episode(source: ViewSource, episode_index: int, save: str | os.PathLike
 
     result = ViewResult(saved=out, entities=layout.entities + ["about"], steps=layout.steps)
     if out is None:
-        rec.spawn(default_blueprint=blueprint(layout))
+        rr.spawn(recording=rec, default_blueprint=blueprint(layout),
+                 executable_path=viewer_executable())
         record()
         return result
     out.parent.mkdir(parents=True, exist_ok=True)
