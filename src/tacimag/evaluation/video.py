@@ -26,6 +26,7 @@ shear_arrows(tactile_ff, max_force) -> (row, col, vectors)   arrows in cell pitc
 compose_frame(step, panel_height=192, ...) -> (H, W, 3) uint8, H and W even
 write_frames(frames, out, fps=20, overwrite=False) -> Path   (.mp4, .gif, PNG folder)
 render_episode(episode, out, fps=20, ...) -> Path
+episode_force_scale(fields) -> float   the shared scale [N] of an episode's force fields
 """
 
 from __future__ import annotations
@@ -46,6 +47,7 @@ import numpy as np
 __all__ = [
     "SUPPORTED_OUTPUTS",
     "compose_frame",
+    "episode_force_scale",
     "force_field_image",
     "render_episode",
     "shear_arrows",
@@ -611,6 +613,14 @@ def _episode_length(episode: Mapping[str, np.ndarray], extra: Mapping[str, np.nd
     return next(iter(lengths.values()))
 
 
+def episode_force_scale(fields: Iterable[np.ndarray]) -> float:
+    """The one scale [N] of an episode's force fields ``(T, rows, cols, 3)`` (real and
+    imagined): their largest normal force, floored at 1e-6 N; non-finite values are
+    ignored."""
+    normals = [np.nanmax(np.asarray(a)[..., 0]) for a in fields if len(a)]
+    return max([1e-6, *(float(n) for n in normals if np.isfinite(n))])
+
+
 def render_episode(
     episode: Mapping[str, np.ndarray],
     out: str | os.PathLike,
@@ -636,8 +646,7 @@ def render_episode(
     ff_arrays = [episode.get("tactile_ff"), episode.get("tactile_ff_right")] + [
         v for v in extra.values() if v is not None and len(v) and _is_force_field(np.asarray(v[0]))
     ]
-    normals = [np.nanmax(np.asarray(a)[..., 0]) for a in ff_arrays if a is not None and len(a)]
-    max_force = max([1e-6, *(float(n) for n in normals if np.isfinite(n))])
+    max_force = episode_force_scale([a for a in ff_arrays if a is not None])
     gripper = episode.get("gripper")
 
     def frames() -> Iterator[np.ndarray]:

@@ -11,8 +11,9 @@ when a store does not record its rate). Entities::
                                                 taxel (10 x 14), inferno, 0 .. the episode's
                                                 largest normal force
     tactile/ff/shear                Arrows2D    TacFF shear, one arrow per loaded taxel from
-                                                its centre; the episode's largest force is
-                                                2 taxels long (as in ``tacimag render``)
+                                                its centre; a shear of the episode's largest
+                                                normal force is 2 taxels long, clipped at 3
+                                                (as in ``tacimag render``)
     tactile_right/...               the same for a second finger's sensor, if any
     imagined/rgb, imagined/ff/...   an imagination model's tactile, the same way
     force/real, force/imagined      Scalars     net TacFF force [N]: normal, shear x, shear y
@@ -40,7 +41,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tacimag.evaluation.video import ARROW_COLOR, COLORMAP, shear_arrows
+from tacimag.evaluation.video import ARROW_COLOR, COLORMAP, episode_force_scale, shear_arrows
 
 APPLICATION_ID = "tacimag"
 
@@ -176,18 +177,6 @@ def _episode_length(episode: Mapping[str, np.ndarray]) -> int:
     return next(iter(lengths.values()))
 
 
-def force_scale(fields: list[np.ndarray]) -> float:
-    """One scale [N] for force fields ``(T, rows, cols, 3)``: the largest normal force or
-    shear magnitude over all of them, floored at 1e-6 N."""
-    largest = [1e-6]
-    for ff in fields:
-        ff = np.nan_to_num(np.asarray(ff, np.float32))
-        if ff.size:
-            largest.append(float(ff[..., 0].max()))
-            largest.append(float(np.sqrt((ff[..., 1] ** 2 + ff[..., 2] ** 2).max())))
-    return max(largest)
-
-
 def _log_force_field(rec, rr, entity: str, ff: np.ndarray, scale: float) -> None:
     """One TacFF ``(rows, cols, 3)`` [N]: normal as a colormapped depth image, shear arrows."""
     ff = np.nan_to_num(np.asarray(ff, np.float32))
@@ -254,7 +243,8 @@ def layout_episode(episode: Mapping[str, np.ndarray],
         series["force/real"] = (_net_force(arrays["tactile_ff"]), _FORCE_NAMES)
     if "tactile_ff" in imagined:
         series["force/imagined"] = (_net_force(imagined["tactile_ff"]), _FORCE_NAMES)
-    return EpisodeLayout(steps=steps, images=images, series=series, scale=force_scale(fields))
+    return EpisodeLayout(steps=steps, images=images, series=series,
+                         scale=episode_force_scale(fields))
 
 
 def log_episode(rec, layout: EpisodeLayout, control_hz: float | None = None) -> None:
@@ -310,8 +300,8 @@ def _about(source: ViewSource, store, episode_index: int, control_hz) -> str:
     if source.imagination is not None:
         lines.append(f"- imagined tactile: `{source.imagination}` (one DDIM sample per step)")
     lines += ["", "TacFF: normal force [N] as the colour (inferno, the depth value is the "
-              "force in newtons), shear as cyan arrows (the episode's largest force is 2 "
-              "taxels long); real and imagined share one scale."]
+              "force in newtons), shear as cyan arrows (a shear of the episode's largest "
+              "normal force is 2 taxels long); real and imagined share one scale."]
     return "\n".join(lines)
 
 
