@@ -110,25 +110,27 @@ def cmd_info(args) -> int:
     return 0
 
 
+def check_episode_index(store, episode: int) -> None:
+    """``--episode`` names one of the store's episodes (ValueError if not)."""
+    if len(store) == 0:
+        raise ValueError(f"{store.path} holds no episodes")
+    if not 0 <= episode < len(store):
+        raise ValueError(f"{store.path} has episodes 0..{len(store) - 1}; got --episode {episode}")
+
+
 def cmd_render(args) -> int:
     from tacimag.data import EpisodeStore
     from tacimag.evaluation.video import render_episode
 
     store = EpisodeStore.open(args.path)
-    if not 0 <= args.episode < len(store):
-        raise ValueError(
-            f"{args.path} has episodes 0..{len(store) - 1}; got --episode {args.episode}"
-        )
+    check_episode_index(store, args.episode)
     episode = store.episode(args.episode)
     extra = None
     if args.imagination:
-        from tacimag.evaluation.fidelity import check_model_matches_data
-        from tacimag.imagination.pretrained import load_pretrained
+        from tacimag.evaluation.fidelity import imagine_episode
 
-        model = load_pretrained(args.imagination)
-        check_model_matches_data(model, store)
-        key = model.spec.target_key
-        extra = {f"imagined {key.replace('tactile_', '')}": model.imagine_dataset(episode)[:, 0]}
+        key, imagined = imagine_episode(args.imagination, store, episode)
+        extra = {f"imagined {key.replace('tactile_', '')}": imagined}
     out = render_episode(episode, args.out, fps=args.fps, overwrite=args.overwrite, extra=extra)
     print(f"wrote {out}")
     return 0
@@ -168,6 +170,22 @@ def cmd_import(args) -> int:
     print(f"wrote {len(store)} episodes, {store.n_steps} steps to {args.out} "
           f"(task {attrs['task']!r}, camera {attrs.get('camera')!r}, "
           f"{attrs.get('control_hz')} Hz){note}")
+    return 0
+
+
+def cmd_view(args) -> int:
+    from tacimag.evaluation.viewer import resolve_source, view_episode, viewer_executable
+
+    source = resolve_source(args.path, args.imagination)
+    for note in source.notes:
+        print(f"view: {note}")
+    result = view_episode(source, args.episode, save=args.save, overwrite=args.overwrite)
+    if result.saved is None:
+        print(f"sent {result.steps} steps to the rerun viewer")
+    else:
+        why = "" if args.save else "no display, so "
+        print(f"{why}wrote {result.saved} ({result.steps} steps); open it with: "
+              f"{viewer_executable() or 'rerun'} {result.saved}")
     return 0
 
 
@@ -404,6 +422,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--imagination", metavar="MODEL",
                    help="also show this imagination model's tactile beside the real one")
     p.set_defaults(func=cmd_render)
+
+    p = sub.add_parser("view", help="an episode in the rerun viewer: cameras, TacRGB, TacFF, "
+                                    "proprioception, actions (and imagined touch) on one "
+                                    "timeline")
+    p.add_argument("path", metavar="DATA|RUN",
+                   help="a dataset, a policy run (its dataset) or an imagination model")
+    p.add_argument("--episode", type=int, default=0)
+    p.add_argument("--imagination", metavar="MODEL",
+                   help="also show this imagination model's tactile beside the real one "
+                        "(default for an *_imag run: the model it was trained with)")
+    p.add_argument("--save", metavar="FILE.rrd",
+                   help="write the recording to this file instead of spawning the viewer "
+                        "(without a display: <dataset>_episode<N>.rrd here)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing FILE.rrd")
+    p.set_defaults(func=cmd_view)
 
     p = sub.add_parser("train-imagination", help="train a stage-1 tactile imagination model")
     p.add_argument("--data", required=True)
