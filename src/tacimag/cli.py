@@ -10,6 +10,7 @@ import argparse
 import json
 import os
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 
 
@@ -40,10 +41,9 @@ def _sim_overrides(args) -> dict:
 
 
 def cmd_collect(args) -> int:
-    from tqdm import tqdm
-
     from tacimag.data.collect import check_collect_args, collect, expert_success_rate
     from tacimag.data.store import DatasetError
+    from tacimag.progress import ProgressBar
 
     if args.overwrite and args.append:
         raise ValueError("--overwrite and --append exclude each other")
@@ -66,7 +66,7 @@ def cmd_collect(args) -> int:
 
     def progress(n: int) -> None:
         if not bars:
-            bars.append(tqdm(total=total, desc=f"collect {args.task}", unit="ep"))
+            bars.append(ProgressBar(total=total, desc=f"collect {args.task}", unit="ep"))
         bars[0].update(n)
 
     try:
@@ -236,6 +236,36 @@ def cmd_report(args) -> int:
 DEMO_TASK, DEMO_TACTILE = "sorting", ["vision", "ff_real"]
 
 
+@dataclass(frozen=True)
+class MeasuredDuration:
+    """How long a run took, and on what machine."""
+
+    minutes: float
+    cores: int
+    measured: str  # when, on what, where it is written up
+
+
+# `tacimag demo` timed end to end (no set-up); BENCHMARKS.md, "`make demo`, timed"
+DEMO_DURATION = {
+    "full": MeasuredDuration(8.3, 2, "2026-12-16, idle 2-core machine, commit e95c302; "
+                                     "BENCHMARKS.md"),
+    "quick": MeasuredDuration(0.0, 2, "TODO"),
+}
+
+
+def demo_duration_note(quick: bool, cores: int | None, load_average: float | None) -> list[str]:
+    """What `tacimag demo` says up front about how long it will take on this machine."""
+    d = DEMO_DURATION["quick" if quick else "full"]
+    lines = [f"tacimag demo{' --quick' if quick else ''}: about {d.minutes:.1f} min on a "
+             f"{d.cores}-core CPU machine (measured {d.measured})"]
+    if cores is not None and cores != d.cores:
+        lines.append(f"  this machine has {cores} cores; the figure is for {d.cores}")
+    if load_average is not None and load_average >= 1.0:
+        lines.append(f"  load average now {load_average:.1f}: other work here will make it "
+                     "slower")
+    return lines
+
+
 def cmd_demo(args) -> int:
     """The main job: the study's question on one task, small enough for 2 CPU cores.
 
@@ -250,6 +280,8 @@ def cmd_demo(args) -> int:
 
     from tacimag.evaluation.study import StudySettings, run_study
 
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
+    print("\n".join(demo_duration_note(args.quick, os.cpu_count(), load)), flush=True)
     size = "tiny" if args.quick else "quick"
     settings = StudySettings.preset(size)
     if not args.quick:

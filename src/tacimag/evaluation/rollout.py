@@ -94,14 +94,13 @@ def _worker_rollout(job: tuple[str, int, bool]) -> dict:
 
 def evaluate_policy(run_dir: str, checkpoints: int = 10, inits: int = 50, workers: int = 2,
                     videos: int = 2, out: str | None = None, progress: bool = True) -> dict:
-    from tqdm import tqdm
-
     from tacimag.checksum import sealed
     from tacimag.data.store import EpisodeStore
     from tacimag.evaluation.video import write_frames
     from tacimag.models.checkpoint import CheckpointError, write_json
     from tacimag.models.validation import check_int
     from tacimag.policy.pretrained import policy_checkpoints, read_policy_config
+    from tacimag.progress import ProgressBar
 
     for name, value, least in (("checkpoints", checkpoints, 1), ("inits", inits, 1),
                                ("workers", workers, 1), ("videos", videos, 0)):
@@ -124,7 +123,7 @@ def evaluate_policy(run_dir: str, checkpoints: int = 10, inits: int = 50, worker
     ctx = mp.get_context("spawn")
     with ctx.Pool(max(1, workers), initializer=_init_worker,
                   initargs=(str(run_dir), task, "quick", overrides)) as pool:
-        for result in tqdm(pool.imap(_worker_rollout, jobs), total=len(jobs),
+        for result in ProgressBar(pool.imap(_worker_rollout, jobs), total=len(jobs),
                            desc=f"evaluate {meta['tactile']}", disable=not progress, unit="ep"):
             results.append(result)
     out_dir = Path(out or run_dir) / "eval"

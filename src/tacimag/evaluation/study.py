@@ -24,12 +24,21 @@ import shutil
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
 from dataclasses import asdict, dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
+from typing import TextIO
 
+from tacimag.evaluation.study_progress import (
+    StudyDisplay,
+    StudyProgress,
+    format_duration,
+    measured_costs,
+)
 from tacimag.policy.config import TACTILE_CONFIGS
+from tacimag.progress import PROGRESS_FILE_ENV
 
 
 @dataclass(frozen=True)
@@ -76,6 +85,10 @@ class Unit:
     command: list[str]
     deps: list[str] = field(default_factory=list)
     output: str = ""  # folder or file the unit owns (cleared when it is redone)
+    # its size for the time-left estimate: items its progress bar counts, in work_unit
+    # ("ep": episodes or rollouts, "step": training steps); 1 and "" for a unit without a bar
+    work: int = 1
+    work_unit: str = ""
 
 
 def _tacimag() -> list[str]:
@@ -103,7 +116,7 @@ def build_plan(out: str, tasks: list[str], tactile: list[str], seeds: list[int],
         units.append(Unit(f"collect:{task}", "collect", [
             "collect", "--task", task, "--episodes", str(s.episodes), "--out", data,
             "--seed", "0", "--workers", str(s.workers), "--append", "--preset", model_preset],
-            output=data))
+            output=data, work=s.episodes, work_unit="ep"))
         # a stage-1 model (and its fidelity) for each representation a configuration imagines
         modalities = sorted({TACTILE_CONFIGS[t][0] for t in tactile
                              if TACTILE_CONFIGS[t][1] == "imagined"})
@@ -112,7 +125,8 @@ def build_plan(out: str, tasks: list[str], tactile: list[str], seeds: list[int],
             units.append(Unit(f"imagination:{task}:{modality}", "imagination", [
                 "train-imagination", "--data", data, "--modality", modality, "--out", model,
                 "--preset", model_preset, "--steps", str(s.imagination_steps)],
-                deps=[f"collect:{task}"], output=model))
+                deps=[f"collect:{task}"], output=model, work=s.imagination_steps,
+                work_unit="step"))
             units.append(Unit(f"eval-imagination:{task}:{modality}", "eval-imagination", [
                 "eval-imagination", "--model", model, "--data", data, "--max-frames", "600"],
                 deps=[f"imagination:{task}:{modality}"]))
@@ -129,11 +143,13 @@ def build_plan(out: str, tasks: list[str], tactile: list[str], seeds: list[int],
                     command += ["--imagination", str(root / task / f"imag-{modality}")]
                     deps.append(f"imagination:{task}:{modality}")
                 units.append(Unit(f"policy:{task}:{name}:seed{seed}", "policy", command,
-                                  deps=deps, output=run))
+                                  deps=deps, output=run, work=s.policy_steps,
+                                  work_unit="step"))
                 units.append(Unit(f"evaluate:{task}:{name}:seed{seed}", "evaluate", [
                     "evaluate", "--run", run, "--checkpoints", str(s.eval_checkpoints),
                     "--inits", str(s.eval_inits), "--workers", str(s.workers),
-                    "--videos", str(s.videos)], deps=[f"policy:{task}:{name}:seed{seed}"]))
+                    "--videos", str(s.videos)], deps=[f"policy:{task}:{name}:seed{seed}"],
+                    work=s.eval_checkpoints * s.eval_inits, work_unit="ep"))
     units.append(Unit("report", "report", ["report", "--study", str(root)],
                       deps=[u.id for u in units if u.kind in ("evaluate", "eval-imagination")]))
     return units
@@ -189,7 +205,16 @@ def _now() -> str:
     return datetime.now(timezone.utc).isoformat(timespec="seconds")
 
 
-def _run_unit(root: Path, unit: Unit, unit_hash: str, log, threads: int | None = None) -> None:
+def _log_file(root: Path, unit_id: str) -> Path:
+    return root / "logs" / (unit_id.replace(":", "__") + ".log")
+
+
+def _progress_file(root: Path, unit_id: str) -> Path:
+    """Where a unit's progress bar keeps its state (``tacimag.progress``) for the console."""
+    return root / "logs" / (unit_id.replace(":", "__") + ".progress.json")
+
+
+def _run_unit(root: Path, unit: Unit, unit_hash: str, threads: int | None = None) -> None:
     marker = _marker(root, unit.id)
     if marker.exists():  # stale: its inputs or configuration changed
         marker.unlink()
@@ -197,9 +222,11 @@ def _run_unit(root: Path, unit: Unit, unit_hash: str, log, threads: int | None =
             # the command refuses a folder trained with other settings: start it afresh
             shutil.rmtree(unit.output)
     started, t0 = _now(), time.time()
-    log_file = root / "logs" / (unit.id.replace(":", "__") + ".log")
+    log_file = _log_file(root, unit.id)
     log_file.parent.mkdir(parents=True, exist_ok=True)
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    progress_file = _progress_file(root, unit.id)
+    progress_file.unlink(missing_ok=True)  # an earlier run's state is not this run's
+    env = dict(os.environ, PYTHONUNBUFFERED="1", **{PROGRESS_FILE_ENV: str(progress_file)})
     if threads is not None:
         # units side by side: oversubscribed torch threads slow every unit ~10x on a CPU
         env["OMP_NUM_THREADS"] = str(threads)
@@ -214,7 +241,51 @@ def _run_unit(root: Path, unit: Unit, unit_hash: str, log, threads: int | None =
     marker.write_text(json.dumps({"id": unit.id, "kind": unit.kind, "command": unit.command,
                                   "hash": unit_hash, "started": started, "finished": _now(),
                                   "duration_s": time.time() - t0}, indent=2))
-    log(f"done  {unit.id}  ({time.time() - t0:.0f} s)")
+
+
+def run_units(root: Path, units: list[Unit], done: set[str], jobs: int = 1,
+              display: StudyDisplay | None = None,
+              before_start: Callable[[Unit], None] | None = None) -> None:
+    """Run the units of a plan not in ``done``, ``jobs`` at a time, each after its dependencies.
+
+    The console (``display``; by default on stdout) shows a ``start``/``done``
+    line per unit and, between them, the study's progress and time left.
+    ``before_start(unit)`` is called just before a unit starts.
+    """
+    hashes = unit_hashes(units)
+    jobs = max(1, jobs)
+    if display is None:
+        display = StudyDisplay(StudyProgress(units, done, jobs))
+    progress = display.progress
+    pending = {u.id: u for u in units if u.id not in progress.done}
+    running: dict = {}
+    threads = max(1, (os.cpu_count() or 1) // jobs) if jobs > 1 else None
+    with ThreadPoolExecutor(max_workers=jobs) as pool:
+        try:
+            while pending or running:
+                ready = [u for u in pending.values()
+                         if all(d in progress.done for d in u.deps)][: jobs - len(running)]
+                for unit in ready:
+                    if before_start is not None:
+                        before_start(unit)
+                    progress.start(unit.id, _progress_file(root, unit.id))
+                    display.message(f"start {unit.id}")
+                    running[pool.submit(_run_unit, root, unit, hashes[unit.id],
+                                        threads)] = unit.id
+                    pending.pop(unit.id)
+                if not running:
+                    raise RuntimeError("study plan has unsatisfiable dependencies")
+                finished, _ = wait(running, timeout=display.tick_s,
+                                   return_when=FIRST_COMPLETED)
+                for future in finished:
+                    unit_id = running.pop(future)
+                    future.result()  # re-raises a failed unit
+                    duration = progress.finish(unit_id)
+                    display.message(f"done  {unit_id}  ({format_duration(duration)}; "
+                                    f"{len(progress.done)}/{len(units)} units done)")
+                display.refresh()
+        finally:
+            display.close()  # before the pool waits for units still running
 
 
 def _versions() -> dict:
@@ -229,10 +300,11 @@ def _versions() -> dict:
 
 def run_study(out: str, tasks: list[str], tactile: list[str], seeds: list[int],
               preset: str = "quick", jobs: int = 1, settings: StudySettings | None = None,
-              log=print) -> Path:
+              console: TextIO | None = None) -> Path:
+    """Run a study's plan (``build_plan``), skipping the units already done, and
+    show its progress on ``console`` (default stdout; ``StudyDisplay``)."""
     root = Path(out)
     units = build_plan(out, tasks, tactile, seeds, preset, settings)
-    hashes = unit_hashes(units)
     s = settings or StudySettings.preset("quick" if preset == "paper" else preset)
     root.mkdir(parents=True, exist_ok=True)
     study_file = root / "study.json"
@@ -246,32 +318,20 @@ def run_study(out: str, tasks: list[str], tactile: list[str], seeds: list[int],
     for unit in units:
         if any(d not in done for d in unit.deps):
             done.discard(unit.id)
-    todo = [u for u in units if u.id not in done]
-    log(f"study {root}: {len(units)} units, {len(units) - len(todo)} already done, "
-        f"{len(todo)} to run")
-    pending = {u.id: u for u in todo}
-    running: dict = {}
-    with ThreadPoolExecutor(max_workers=max(1, jobs)) as pool:
-        while pending or running:
-            ready = [u for u in pending.values()
-                     if all(d in done for d in u.deps)][: max(1, jobs) - len(running)]
-            for unit in ready:
-                if unit.kind == "report":
-                    # every experiment unit is done: the report may call the study finished
-                    info["finished"] = _now()
-                    study_file.write_text(json.dumps(info, indent=2))
-                log(f"start {unit.id}")
-                threads = max(1, (os.cpu_count() or 1) // jobs) if jobs > 1 else None
-                running[pool.submit(_run_unit, root, unit, hashes[unit.id], log,
-                                    threads)] = unit.id
-                pending.pop(unit.id)
-            if not running:
-                raise RuntimeError("study plan has unsatisfiable dependencies")
-            finished, _ = wait(running, return_when=FIRST_COMPLETED)
-            for future in finished:
-                unit_id = running.pop(future)
-                future.result()  # re-raises a failed unit
-                done.add(unit_id)
+    progress = StudyProgress(units, done, jobs, costs=measured_costs(preset))
+    display = StudyDisplay(progress, console)
+    display.message(f"study {root}: {len(units)} units, {len(done)} already done, "
+                    f"{len(units) - len(done)} to run (logs in {root / 'logs'})")
+
+    def before_start(unit: Unit) -> None:
+        if unit.kind == "report":
+            # every experiment unit is done: the report may call the study finished
+            info["finished"] = _now()
+            study_file.write_text(json.dumps(info, indent=2))
+
+    run_units(root, units, done, jobs, display, before_start)
+    display.message(f"study done: {len(progress.done)}/{len(units)} units, "
+                    f"{format_duration(progress.elapsed())}")
     if info["finished"] is None:  # nothing was left to run
         info["finished"] = _now()
         study_file.write_text(json.dumps(info, indent=2))

@@ -31,7 +31,6 @@ import torch
 from accelerate import Accelerator
 from diffusers.optimization import get_cosine_schedule_with_warmup
 from torch import nn
-from tqdm import tqdm
 
 from tacimag.models.checkpoint import (
     latest_training_state,
@@ -45,6 +44,7 @@ from tacimag.models.checkpoint import (
     write_json,
 )
 from tacimag.models.ema import EMA
+from tacimag.progress import ProgressBar
 from tacimag.testing_hooks import kill_point
 
 
@@ -128,7 +128,7 @@ def run_training(model: nn.Module, out_dir: str | Path, identity: dict, settings
     log_path = out_dir / "log.jsonl"
     if accelerator.is_main_process:
         truncate_log(log_path, start_step)
-    bar = tqdm(total=settings.steps, initial=start_step, desc=desc, unit="step",
+    bar = ProgressBar(total=settings.steps, initial=start_step, desc=desc, unit="step",
                disable=not (progress and accelerator.is_main_process))
     started = time.time()
     for step in range(start_step, settings.steps):

@@ -13,7 +13,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
 from tacimag.data.frames import load_frames, split_episodes, state_keys
 from tacimag.data.sequences import SequenceSampler
@@ -26,6 +25,7 @@ from tacimag.policy.config import PolicyConfig
 from tacimag.policy.model import DiffusionPolicy, fit_policy_spec, resize_camera
 from tacimag.policy.pretrained import file_sha256, make_tactile_source, save_policy
 from tacimag.policy.tactile import IMAGINED_KEY, PrecomputedImagination
+from tacimag.progress import ProgressBar
 
 
 def check_imagination_matches(source, store: EpisodeStore, camera: str) -> None:
@@ -94,7 +94,7 @@ def train_policy(data: str, out: str, config: PolicyConfig, imagination: str | N
     elif config.source == "imagined":
         # statistics of what the policy will actually see: imagined tactile
         if config.imagination_samples > 0:
-            bar = tqdm(total=len(frames["action"]), desc="imagine the dataset's tactile",
+            bar = ProgressBar(total=len(frames["action"]), desc="imagine the dataset's tactile",
                        unit="frame", disable=not progress)
             imagined = source.imagine_frames({k: frames[k] for k in source.model.required_keys},
                                              config.imagination_samples, config.seed,
