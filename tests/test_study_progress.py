@@ -14,6 +14,7 @@ from tacimag.evaluation import study
 from tacimag.evaluation.study import Unit, run_units
 from tacimag.evaluation.study_progress import (
     Estimate,
+    KindCost,
     StudyDisplay,
     StudyProgress,
     format_duration,
@@ -142,30 +143,33 @@ def test_time_left_uses_each_units_own_rate_then_its_kinds(tmp_path):
     assert not estimate.exact and estimate.seconds == pytest.approx(180)
     assert "more than 3m00s left" in progress.overall_line()
 
-    # once evaluate:t:a has run (60 rollouts in 30 s), evaluate:t:b is expected at its rate
+    # once evaluate:t:a has run (30 s: 6 s of start-up, 60 rollouts in 24 s),
+    # evaluate:t:b is expected to cost the same
     progress.finish("policy:t:a")
-    progress.start("evaluate:t:a")
+    progress.start("evaluate:t:a", tmp_path / "e.json")
     clock.now += 30
+    write_progress(tmp_path / "e.json", bar(60, 60, unit="ep", elapsed_s=24.0))
     progress.finish("evaluate:t:a")
-    assert progress.unit_left("evaluate:t:b") == pytest.approx(30)
-    progress.costs["report"] = 2.0  # the measured cost of a kind not run yet
+    assert progress.kind_cost("evaluate") == KindCost(pytest.approx(6.0), pytest.approx(0.4))
+    assert progress.unit_left("evaluate:t:b") == pytest.approx(6 + 60 * 0.4)
+    progress.costs["report"] = KindCost(2.0, None)  # the measured cost of a kind not run yet
     estimate = progress.estimate()
     assert estimate.exact
-    assert estimate.seconds == pytest.approx(900 * 0.2 + 30 + 2)
+    assert estimate.seconds == pytest.approx(900 * 0.2 + 30 + 2)  # b, its evaluation, report
     line = progress.overall_line()
     assert line.startswith("study: 3/6 units done, 1 running | 1m00s elapsed | ~")
 
 
 def test_a_unit_before_its_first_item_and_in_an_earlier_phase(tmp_path):
     clock = FakeClock()
-    costs = {"policy": 0.1}
+    costs = {"policy": KindCost(fixed_s=5.0, seconds_per_item=0.1)}
     progress = StudyProgress(PLAN, {"collect:t"}, jobs=2, costs=costs, clock=clock)
     path = tmp_path / "a.json"
     progress.start("policy:t:a", path)
     clock.now += 4
-    # starting: the kind's cost for the whole unit, less what it has run
-    assert progress.unit_left("policy:t:a") == pytest.approx(1000 * 0.1 - 4)
-    assert "starting, 4s so far, ~1m36s left" in progress.unit_line("policy:t:a")
+    # starting: what is left of the kind's start-up, then all its steps at the kind's rate
+    assert progress.unit_left("policy:t:a") == pytest.approx(1 + 1000 * 0.1)
+    assert "starting, 4s so far, ~1m41s left" in progress.unit_line("policy:t:a")
     # imagining the dataset before training: that phase's own time left, then the training
     write_progress(path, bar(300, 1000, unit="frame", elapsed_s=3.0, desc="imagine"))
     progress.poll()
@@ -177,8 +181,10 @@ def test_the_measured_costs_apply_to_the_quick_preset_only():
     quick = measured_costs("quick")
     assert set(quick) == {"collect", "policy", "evaluate", "report", "imagination",
                           "eval-imagination"}
-    # the demo's two policies: 320.4 s and 416.5 s for 3,000 steps each
-    assert quick["policy"] == pytest.approx((320.4 + 416.5) / 6000)
+    # the demo's two policies: 320.4 s and 416.5 s, of which 310.5 s and 406.4 s for
+    # their 3,000 steps each
+    assert quick["policy"] == KindCost(pytest.approx(10.0), pytest.approx(716.9 / 6000))
+    assert quick["report"] == KindCost(1.0, None)
     assert measured_costs("paper") == {}
 
 
@@ -199,11 +205,12 @@ def test_on_a_terminal_the_live_lines_are_redrawn_in_place(tmp_path):
     write_progress(tmp_path / "c.json", bar(20, 50, unit="ep", elapsed_s=10.0, desc="collect t"))
     clock.now += 12
     display.refresh()
-    # measured costs: collect 50 x 0.516 s, a policy 1,000 x 0.123 s, an evaluation
-    # 60 x 1.20 s, the report 1.0 s (two policies side by side): 3m42s in all; after 12 s
-    # collect runs at its own 0.5 s an episode, 30 left: 15 s, and the rest as before: 3m31s
-    first = "study: 0/6 units done | 0s elapsed | ~3m42s left"
-    overall = "study: 0/6 units done, 1 running | 12s elapsed | ~3m31s left"
+    # measured costs: collect 50 x 0.516 s, a policy 10.0 s + 1,000 x 0.119 s, an
+    # evaluation 3.85 s + 60 x 1.137 s, the report 1.0 s (the policies side by side)
+    rest = (10.0 + 1000 * 716.9 / 6000) + (3.85 + 60 * 136.4 / 120) + 1.0
+    first = f"study: 0/6 units done | 0s elapsed | ~{format_duration(50 * 0.516 + rest)} left"
+    # after 12 s collect runs at its own 0.5 s an episode: 30 episodes left, 15 s
+    overall = f"study: 0/6 units done, 1 running | 12s elapsed | ~{format_duration(15 + rest)} left"
     unit = "  collect:t  [########------------]  40% 20/50 ep, 12s so far, ~15s left"
     # the second drawing moves up over the first (1 line) and erases it; lines fit the width
     assert stream.getvalue() == (f"start collect:t\n{first}\n\x1b[1F\x1b[J"
@@ -211,6 +218,8 @@ def test_on_a_terminal_the_live_lines_are_redrawn_in_place(tmp_path):
     display.message("done  collect:t")
     display.close()
     assert stream.getvalue().endswith("\x1b[2F\x1b[J")  # the permanent lines stay above
+    display.message("study done")  # after close: a plain line, no live block again
+    assert stream.getvalue().endswith("\x1b[2F\x1b[Jstudy done\n")
     assert "\r" not in stream.getvalue()
 
 
@@ -229,7 +238,7 @@ def test_elsewhere_plain_lines_at_an_interval_without_control_characters(tmp_pat
     display.close()
     lines = stream.getvalue().splitlines()
     assert lines == ["start collect:t",
-                     "study: 0/6 units done, 1 running | 1m01s elapsed | ~3m31s left",
+                     "study: 0/6 units done, 1 running | 1m01s elapsed | ~3m38s left",
                      "  collect:t   40% 20/50 ep, 1m01s so far, ~15s left"]
     assert "\x1b" not in stream.getvalue() and "\r" not in stream.getvalue()
 

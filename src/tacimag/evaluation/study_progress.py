@@ -6,19 +6,23 @@ estimates the time left, and :class:`StudyDisplay` shows it: redrawn in place
 on a terminal, as plain lines at an interval anywhere else (a pipe, CI, a log
 file), so that logs hold no carriage-return redraws.
 
-How the time left is estimated: every unit has a size in items (``Unit.work``:
-episodes to collect, training steps, rollouts; 1 for a unit without a bar).
+How the time left is estimated. Every unit has a size in items
+(``Unit.work``: episodes to collect, training steps, rollouts), counted by its
+progress bar, and its kind (collect, policy, ...) has a cost: a fixed part
+(start-up and wrap-up: the unit's wall time outside its bar) and seconds per
+item (wall time inside the bar / items).
 
-* A running unit's remaining items come from its own bar, at its own rate
-  (wall seconds per item this run); before its first item, at its kind's rate.
-* A kind's rate (seconds per item) is that of this run's units of the kind:
-  the finished ones (duration / size, start-up included) and the running ones
-  (their bars); before any has run, the rate measured in an earlier study on
-  the 2-core machine (:data:`MEASURED_COSTS`, quick preset only).
+* A running unit's time left is its bar's items left at its own rate (its
+  kind's before its first item), or, before its bar opens, what is left of its
+  kind's fixed part plus all its items at its kind's rate.
+* A kind's cost comes from this run's units of that kind, finished (final bar
+  state against duration) and running (bar so far; time before the bar); a kind
+  not run yet takes the cost measured in an earlier study on the 2-core
+  machine (:data:`MEASURED_COSTS`; for the quick preset only).
 * The units left are then scheduled as the runner schedules them (plan order,
   after their dependencies, ``jobs`` at a time), and the time left is when the
-  last one would finish. Where some unit's time is not known (a kind with no
-  rate yet), it counts as 0 and the estimate is shown as a lower bound.
+  last one would finish. A unit whose cost is not known yet counts as 0, and
+  the estimate is shown as a lower bound ("more than ...").
 """
 
 from __future__ import annotations
@@ -36,38 +40,53 @@ from tacimag.progress import BarState, read_progress
 
 
 @dataclass(frozen=True)
-class MeasuredCost:
-    """Wall time of finished study units of one kind: ``seconds`` for ``items`` together."""
+class KindCost:
+    """One unit of a kind costs ``fixed_s`` plus ``seconds_per_item`` per item (None: unknown)."""
 
-    seconds: float
-    items: int
+    fixed_s: float | None
+    seconds_per_item: float | None
+
+
+@dataclass(frozen=True)
+class MeasuredCost:
+    """Finished study units of one kind: each one's wall time (``durations_s``), the part
+    of it inside its progress bar (``bar_s``) and the items the bar counted."""
+
+    durations_s: tuple[float, ...]
+    bar_s: tuple[float, ...]
+    items: tuple[int, ...]
     source: str
 
-    @property
-    def seconds_per_item(self) -> float:
-        return self.seconds / self.items
+    def cost(self) -> KindCost:
+        outside = [d - b for d, b in zip(self.durations_s, self.bar_s)]
+        rate = sum(self.bar_s) / sum(self.items) if sum(self.items) else None
+        return KindCost(sum(outside) / len(outside), rate)
 
 
-_DEMO = ("results/demo/units: `tacimag demo`, 2026-12-16, idle 2-core machine, "
-         "2 units side by side (BENCHMARKS.md)")
-_SORTING = ("results/study-sorting/units: quick study, 2026-12-16, 2-core machine, "
-            "2 units side by side, machine shared")
-# seconds per item of each unit kind at the quick preset, two units side by side on 2 cores
+_DEMO = ("results/demo: `tacimag demo`, 2026-12-16, idle 2-core machine, 2 units side by "
+         "side (BENCHMARKS.md); bar time from log.jsonl's / eval.json's elapsed time")
+_SORTING = ("results/study-sorting: quick study, 2026-12-16, 2-core machine, 2 units side by "
+            "side, the machine shared")
+# what units of each kind cost at the quick preset, two side by side on 2 cores
 MEASURED_COSTS: dict[str, MeasuredCost] = {
-    "collect": MeasuredCost(25.8, 50, _DEMO),  # 50 sorting episodes
-    "policy": MeasuredCost(320.4 + 416.5, 2 * 3000, _DEMO),  # vision, ff_real, batch 32
-    "evaluate": MeasuredCost(91.3 + 52.8, 2 * 60, _DEMO),  # rollouts
-    "report": MeasuredCost(1.0, 1, _DEMO),
-    "imagination": MeasuredCost(461.9 + 514.9, 2 * 1500, _SORTING),  # TacFF steps
-    "eval-imagination": MeasuredCost(20.5 + 14.5, 2, _SORTING),
+    # 50 sorting episodes; the log does not split start-up from episodes: all per episode
+    "collect": MeasuredCost((25.8,), (25.8,), (50,), _DEMO),
+    # vision and ff_real, 3,000 steps at batch 32 each
+    "policy": MeasuredCost((320.4, 416.5), (310.5, 406.4), (3000, 3000), _DEMO),
+    # 60 rollouts each (vision, ff_real)
+    "evaluate": MeasuredCost((91.3, 52.8), (87.4, 49.0), (60, 60), _DEMO),
+    "report": MeasuredCost((1.0,), (0.0,), (0,), _DEMO),
+    # TacFF, 1,500 steps each (sorting, sorting_blind)
+    "imagination": MeasuredCost((461.9, 514.9), (449.4, 494.2), (1500, 1500), _SORTING),
+    "eval-imagination": MeasuredCost((20.5, 14.5), (0.0, 0.0), (0, 0), _SORTING),
 }
 
 
-def measured_costs(preset: str) -> dict[str, float]:
-    """Seconds per item of each unit kind before a study has measured its own (quick only)."""
+def measured_costs(preset: str) -> dict[str, KindCost]:
+    """Each unit kind's cost before a study has measured its own (quick preset only)."""
     if preset != "quick":
         return {}
-    return {kind: cost.seconds_per_item for kind, cost in MEASURED_COSTS.items()}
+    return {kind: measured.cost() for kind, measured in MEASURED_COSTS.items()}
 
 
 @dataclass(frozen=True)
@@ -137,19 +156,20 @@ class StudyProgress:
     """
 
     def __init__(self, units: list, done: set[str], jobs: int = 1,
-                 costs: dict[str, float] | None = None,
+                 costs: dict[str, KindCost] | None = None,
                  clock: Callable[[], float] = time.monotonic):
         self.units = list(units)
         self.by_id = {u.id: u for u in self.units}
         self.done = set(done)
         self.jobs = max(1, jobs)
-        self.costs = dict(costs or {})
+        self.costs = dict(costs or {})  # the measured costs, until this run has its own
         self.clock = clock
         self.started_at = clock()
         self.running: dict[str, float] = {}  # id -> when it started
         self.files: dict[str, Path] = {}
         self.bars: dict[str, BarState] = {}
-        self.durations: dict[str, float] = {}  # units finished in this run
+        # units finished in this run: kind, time outside the bar, time in the bar, its items
+        self.finished: dict[str, tuple[str, float, float, int]] = {}
 
     def start(self, unit_id: str, progress_file: str | Path | None = None) -> None:
         self.running[unit_id] = self.clock()
@@ -158,11 +178,16 @@ class StudyProgress:
 
     def finish(self, unit_id: str) -> float:
         """Marks a unit done; returns how long it ran."""
+        self.poll()  # its bar's final state
         duration = self.clock() - self.running.pop(unit_id)
-        self.durations[unit_id] = duration
+        bar = self.bars.pop(unit_id, None)
+        if bar is not None and self._is_main_bar(unit_id, bar):
+            bar_s, items = min(duration, bar.elapsed_s), bar.n - bar.initial
+        else:
+            bar_s, items = 0.0, 0
+        self.finished[unit_id] = (self.by_id[unit_id].kind, duration - bar_s, bar_s, items)
         self.done.add(unit_id)
         self.files.pop(unit_id, None)
-        self.bars.pop(unit_id, None)
         return duration
 
     def poll(self) -> None:
@@ -183,37 +208,39 @@ class StudyProgress:
         work_unit = self.by_id[unit_id].work_unit
         return bool(work_unit) and bar.unit == work_unit
 
-    def seconds_per_item(self, kind: str) -> float | None:
-        """This run's rate for a unit kind, else the measured one, else None."""
-        seconds = items = 0.0
-        for unit_id, duration in self.durations.items():
-            unit = self.by_id[unit_id]
-            if unit.kind == kind:
-                seconds, items = seconds + duration, items + max(1, unit.work)
+    def kind_cost(self, kind: str) -> KindCost:
+        """This run's cost of a unit kind where it has measured it, else the measured one."""
+        fixed, bar_s, items = [], 0.0, 0
+        for k, outside, inside, n in self.finished.values():
+            if k == kind:
+                fixed.append(outside)
+                bar_s, items = bar_s + inside, items + n
         for unit_id, bar in self.bars.items():
-            if self.by_id[unit_id].kind == kind and self._is_main_bar(unit_id, bar) \
-                    and bar.n > bar.initial:
-                seconds, items = seconds + bar.elapsed_s, items + bar.n - bar.initial
-        if items:
-            return seconds / items
-        return self.costs.get(kind)
+            if self.by_id[unit_id].kind == kind and self._is_main_bar(unit_id, bar):
+                fixed.append(max(0.0, self.unit_elapsed(unit_id) - bar.elapsed_s))
+                if bar.n > bar.initial:
+                    bar_s, items = bar_s + bar.elapsed_s, items + bar.n - bar.initial
+        known = self.costs.get(kind, KindCost(None, None))
+        return KindCost(sum(fixed) / len(fixed) if fixed else known.fixed_s,
+                        bar_s / items if items else known.seconds_per_item)
 
     def unit_left(self, unit_id: str) -> float | None:
         """Seconds until the unit is done; None if not known yet."""
         unit = self.by_id[unit_id]
-        rate = self.seconds_per_item(unit.kind)
-        whole = None if rate is None else max(1, unit.work) * rate
-        if unit_id not in self.running:
-            return whole
+        cost = self.kind_cost(unit.kind)
+        elapsed = self.unit_elapsed(unit_id) if unit_id in self.running else 0.0
+        if not unit.work_unit:  # no bar: all of it is the fixed part
+            return None if cost.fixed_s is None else max(0.0, cost.fixed_s - elapsed)
+        items = None if cost.seconds_per_item is None else unit.work * cost.seconds_per_item
         bar = self.bars.get(unit_id)
-        if bar is None:  # still starting: its kind's whole time, less what it has run
-            return None if whole is None else max(0.0, whole - self.unit_elapsed(unit_id))
+        if bar is None:  # not started, or starting: what is left of the fixed part, then its items
+            return None if items is None else max(0.0, (cost.fixed_s or 0.0) - elapsed) + items
         if self._is_main_bar(unit_id, bar):
-            own = bar.seconds_per_item or rate
+            rate = bar.seconds_per_item or cost.seconds_per_item
             total = bar.total if bar.total is not None else unit.work
-            return None if own is None else max(0, total - bar.n) * own
+            return None if rate is None else max(0, total - bar.n) * rate
         phase = bar.remaining_s  # e.g. imagining the dataset's tactile before training
-        return None if phase is None or whole is None else phase + whole
+        return None if phase is None or items is None else phase + items
 
     def estimate(self) -> Estimate:
         exact = True
@@ -281,6 +308,7 @@ class StudyDisplay:
         self.width = width
         self.tick_s = 0.5 if tty else 1.0  # how often the runner should call refresh
         self._drawn = 0  # lines of the live block on screen
+        self._closed = False
         self._last_plain = progress.clock()
 
     def _columns(self) -> int:
@@ -307,7 +335,7 @@ class StudyDisplay:
 
     def message(self, text: str) -> None:
         """A permanent line (``start``/``done``), above the live block."""
-        if self.tty:
+        if self.tty and not self._closed:
             self._clear()
             self.stream.write(text + "\n")
             self.progress.poll()
@@ -317,6 +345,8 @@ class StudyDisplay:
         self.stream.flush()
 
     def refresh(self) -> None:
+        if self._closed:
+            return
         self.progress.poll()
         if self.tty:
             self._clear()
@@ -329,7 +359,8 @@ class StudyDisplay:
         self.stream.flush()
 
     def close(self) -> None:
-        """Removes the live block (the permanent lines stay)."""
+        """Removes the live block (the permanent lines stay); later messages are plain."""
+        self._closed = True
         if self.tty:
             self._clear()
             self.stream.flush()
