@@ -46,7 +46,8 @@ if [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$want" ] && [ -x .venv/bin/tacimag 
   exit 0
 fi
 [ -x .venv/bin/python ] || "$PY" -m venv .venv
-echo "setup: installing tacimag and its dependencies into .venv (torch pinned to the CPU build)"
+echo "setup: installing tacimag and its dependencies into .venv (torch pinned to the CPU build;" \
+     "a minute or two the first time)"
 .venv/bin/python -m pip install -q --upgrade pip 2>&1 | grep -v "^WARNING: Location" || true
 .venv/bin/python -m pip install -q -c constraints.txt -e ".[dev]" 2>&1 | grep -v "^WARNING: Location" || true
 .venv/bin/python -c "import tacimag, torch, mujoco, zarr, taxim" || { echo "setup: install failed" >&2; exit 1; }

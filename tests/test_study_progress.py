@@ -175,6 +175,13 @@ def test_a_unit_before_its_first_item_and_in_an_earlier_phase(tmp_path):
     progress.poll()
     assert progress.unit_left("policy:t:a") == pytest.approx(700 * 0.01 + 1000 * 0.1)
     assert "300/1000 frame (imagine)" in progress.unit_line("policy:t:a")
+    # training, no step done yet after 30 s: the first one has taken at least that long
+    write_progress(path, bar(0, 1000, elapsed_s=30.0))
+    progress.poll()
+    assert progress.unit_left("policy:t:a") == pytest.approx(1000 * 30.0 - 30.0)
+    write_progress(path, bar(0, 1000, elapsed_s=0.05))  # just opened: the kind's rate
+    progress.poll()
+    assert progress.unit_left("policy:t:a") == pytest.approx(1000 * 0.1 - 0.05)
 
 
 def test_the_measured_costs_apply_to_the_quick_preset_only():
@@ -229,15 +236,17 @@ def test_elsewhere_plain_lines_at_an_interval_without_control_characters(tmp_pat
     display.message("start collect:t")
     display.progress.start("collect:t", tmp_path / "c.json")
     write_progress(tmp_path / "c.json", bar(20, 50, unit="ep", elapsed_s=10.0))
+    display.refresh()  # the first refresh prints the status at once
     clock.now += 30
-    display.refresh()
-    assert stream.getvalue() == "start collect:t\n"  # not yet: an interval has not passed
+    display.refresh()  # not again before an interval has passed
     clock.now += 31
     display.refresh()
-    display.refresh()  # at most one status per interval
+    display.refresh()
     display.close()
     lines = stream.getvalue().splitlines()
-    assert lines == ["start collect:t",
+    assert len(lines) == 1 + 2 + 2
+    assert lines[1].startswith("study: 0/6 units done, 1 running | 0s elapsed | ~")
+    assert lines[:1] + lines[3:] == ["start collect:t",
                      "study: 0/6 units done, 1 running | 1m01s elapsed | ~3m38s left",
                      "  collect:t   40% 20/50 ep, 1m01s so far, ~15s left"]
     assert "\x1b" not in stream.getvalue() and "\r" not in stream.getvalue()
@@ -283,7 +292,7 @@ def test_the_runner_shows_start_done_and_progress_of_fake_units(tmp_path, monkey
 
 def test_the_demo_says_how_long_it_takes_on_this_machine():
     [line] = demo_duration_note(False, 2, 0.1)
-    assert "about 8.3 min on a 2-core CPU machine" in line and "BENCHMARKS.md" in line
+    assert "about 8.3 min on an idle 2-core CPU machine" in line and "BENCHMARKS.md" in line
     lines = demo_duration_note(True, 16, 3.2)
     assert lines[0].startswith("tacimag demo --quick: about ")
     assert "this machine has 16 cores; the figure is for 2" in lines[1]

@@ -242,22 +242,25 @@ class MeasuredDuration:
 
     minutes: float
     cores: int
-    measured: str  # when, on what, where it is written up
+    machine: str  # "an idle 2-core CPU machine"
+    measured: str  # when, at what commit, where it is written up
 
 
-# `tacimag demo` timed end to end (no set-up); BENCHMARKS.md, "`make demo`, timed"
+# `tacimag demo` timed end to end, without the set-up (BENCHMARKS.md, "`make demo`, timed")
 DEMO_DURATION = {
-    "full": MeasuredDuration(8.3, 2, "2026-12-16, idle 2-core machine, commit e95c302; "
-                                     "BENCHMARKS.md"),
-    "quick": MeasuredDuration(0.0, 2, "TODO"),
+    "full": MeasuredDuration(8.3, 2, "an idle 2-core CPU machine",
+                             "2026-12-16, commit e95c302; BENCHMARKS.md"),
+    # no idle machine was at hand: 101 s beside other trainings (142 s at load average 8-12)
+    "quick": MeasuredDuration(1.7, 2, "a 2-core CPU machine busy with other work",
+                              "2026-12-16 at load average 6-9, less when idle; BENCHMARKS.md"),
 }
 
 
 def demo_duration_note(quick: bool, cores: int | None, load_average: float | None) -> list[str]:
-    """What `tacimag demo` says up front about how long it will take on this machine."""
+    """What `tacimag demo` says up front about how long it takes on this kind of machine."""
     d = DEMO_DURATION["quick" if quick else "full"]
-    lines = [f"tacimag demo{' --quick' if quick else ''}: about {d.minutes:.1f} min on a "
-             f"{d.cores}-core CPU machine (measured {d.measured})"]
+    lines = [f"tacimag demo{' --quick' if quick else ''}: about {d.minutes:.1f} min on "
+             f"{d.machine} (measured {d.measured})"]
     if cores is not None and cores != d.cores:
         lines.append(f"  this machine has {cores} cores; the figure is for {d.cores}")
     if load_average is not None and load_average >= 1.0:
@@ -448,7 +451,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("demo", help="the main job: does touch help? sorting, vision vs "
                                     "vision + TacFF, trained live, and its report")
-    p.add_argument("--quick", action="store_true", help="a ~2-minute smoke version")
+    p.add_argument("--quick", action="store_true",
+                   help="a smoke version at the tiny study size (a few minutes)")
     p.add_argument("--out", help="study folder (default runs/demo or runs/demo-quick)")
     p.set_defaults(func=cmd_demo)
     return parser

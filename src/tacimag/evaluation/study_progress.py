@@ -12,9 +12,10 @@ progress bar, and its kind (collect, policy, ...) has a cost: a fixed part
 (start-up and wrap-up: the unit's wall time outside its bar) and seconds per
 item (wall time inside the bar / items).
 
-* A running unit's time left is its bar's items left at its own rate (its
-  kind's before its first item), or, before its bar opens, what is left of its
-  kind's fixed part plus all its items at its kind's rate.
+* A running unit's time left is its bar's items left at its own rate, or,
+  before its first item, at its kind's rate (and at least at the time the bar
+  has been open, which the first item already took); before its bar opens,
+  what is left of its kind's fixed part plus all its items at its kind's rate.
 * A kind's cost comes from this run's units of that kind, finished (final bar
   state against duration) and running (bar so far; time before the bar); a kind
   not run yet takes the cost measured in an earlier study on the 2-core
@@ -236,9 +237,14 @@ class StudyProgress:
         if bar is None:  # not started, or starting: what is left of the fixed part, then its items
             return None if items is None else max(0.0, (cost.fixed_s or 0.0) - elapsed) + items
         if self._is_main_bar(unit_id, bar):
-            rate = bar.seconds_per_item or cost.seconds_per_item
             total = bar.total if bar.total is not None else unit.work
-            return None if rate is None else max(0, total - bar.n) * rate
+            if bar.seconds_per_item is not None:
+                return max(0, total - bar.n) * bar.seconds_per_item
+            if cost.seconds_per_item is None:
+                return None
+            # no item done yet: the first one takes at least as long as the bar has been open
+            rate = max(cost.seconds_per_item, bar.elapsed_s)
+            return max(0.0, max(0, total - bar.n) * rate - bar.elapsed_s)
         phase = bar.remaining_s  # e.g. imagining the dataset's tactile before training
         return None if phase is None or items is None else phase + items
 
@@ -291,8 +297,8 @@ class StudyDisplay:
 
     On a terminal the overall line and one line per running unit are redrawn in
     place (every :meth:`refresh`), below the permanent lines of :meth:`message`
-    (``start``/``done``). Elsewhere the same lines are printed plainly, once
-    every ``plain_interval_s`` seconds.
+    (``start``/``done``). Elsewhere the same lines are printed plainly, at the
+    first refresh and then once every ``plain_interval_s`` seconds.
     """
 
     def __init__(self, progress: StudyProgress, stream: TextIO | None = None,
@@ -309,7 +315,7 @@ class StudyDisplay:
         self.tick_s = 0.5 if tty else 1.0  # how often the runner should call refresh
         self._drawn = 0  # lines of the live block on screen
         self._closed = False
-        self._last_plain = progress.clock()
+        self._last_plain = float("-inf")  # the first refresh prints, then one per interval
 
     def _columns(self) -> int:
         return self.width or shutil.get_terminal_size((100, 24)).columns
