@@ -175,13 +175,16 @@ def test_a_unit_before_its_first_item_and_in_an_earlier_phase(tmp_path):
     progress.poll()
     assert progress.unit_left("policy:t:a") == pytest.approx(700 * 0.01 + 1000 * 0.1)
     assert "300/1000 frame (imagine)" in progress.unit_line("policy:t:a")
-    # training, no step done yet after 30 s: the first one has taken at least that long
-    write_progress(path, bar(0, 1000, elapsed_s=30.0))
-    progress.poll()
-    assert progress.unit_left("policy:t:a") == pytest.approx(1000 * 30.0 - 30.0)
-    write_progress(path, bar(0, 1000, elapsed_s=0.05))  # just opened: the kind's rate
+    # training opened, no step done yet: the kind's rate at first; the file is not
+    # rewritten before the first step, so after 30 s more the bar is 30 s old, and the
+    # first step has taken at least that long
+    write_progress(path, bar(0, 1000, elapsed_s=0.05))
     progress.poll()
     assert progress.unit_left("policy:t:a") == pytest.approx(1000 * 0.1 - 0.05)
+    clock.now += 30
+    progress.poll()
+    assert progress.bar_open_s("policy:t:a") == pytest.approx(30.05)
+    assert progress.unit_left("policy:t:a") == pytest.approx(1000 * 30.05 - 30.05)
 
 
 def test_the_measured_costs_apply_to_the_quick_preset_only():

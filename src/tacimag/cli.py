@@ -250,9 +250,10 @@ class MeasuredDuration:
 DEMO_DURATION = {
     "full": MeasuredDuration(8.3, 2, "an idle 2-core CPU machine",
                              "2026-12-16, commit e95c302; BENCHMARKS.md"),
-    # no idle machine was at hand: 101 s beside other trainings (142 s at load average 8-12)
+    # no idle machine was at hand: the median of 3 runs beside other trainings (64, 101, 142 s)
     "quick": MeasuredDuration(1.7, 2, "a 2-core CPU machine busy with other work",
-                              "2026-12-16 at load average 6-9, less when idle; BENCHMARKS.md"),
+                              "2026-12-16, 1.1-2.4 min in 3 runs at load average 6-12, less "
+                              "when idle; BENCHMARKS.md"),
 }
 
 

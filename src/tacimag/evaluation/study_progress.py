@@ -169,6 +169,7 @@ class StudyProgress:
         self.running: dict[str, float] = {}  # id -> when it started
         self.files: dict[str, Path] = {}
         self.bars: dict[str, BarState] = {}
+        self.bar_seen: dict[str, float] = {}  # when the bar's current state was first read
         # units finished in this run: kind, time outside the bar, time in the bar, its items
         self.finished: dict[str, tuple[str, float, float, int]] = {}
 
@@ -182,6 +183,7 @@ class StudyProgress:
         self.poll()  # its bar's final state
         duration = self.clock() - self.running.pop(unit_id)
         bar = self.bars.pop(unit_id, None)
+        self.bar_seen.pop(unit_id, None)
         if bar is not None and self._is_main_bar(unit_id, bar):
             bar_s, items = min(duration, bar.elapsed_s), bar.n - bar.initial
         else:
@@ -195,8 +197,13 @@ class StudyProgress:
         """Reads the progress file of every running unit."""
         for unit_id, path in self.files.items():
             bar = read_progress(path)
-            if bar is not None:
-                self.bars[unit_id] = bar
+            if bar is not None and bar != self.bars.get(unit_id):
+                self.bars[unit_id], self.bar_seen[unit_id] = bar, self.clock()
+
+    def bar_open_s(self, unit_id: str) -> float:
+        """How long the unit's bar has been open by now: the file is rewritten only as
+        items are done, so a bar waiting for its next item is older than its file says."""
+        return self.bars[unit_id].elapsed_s + self.clock() - self.bar_seen[unit_id]
 
     def elapsed(self) -> float:
         return self.clock() - self.started_at
@@ -218,7 +225,7 @@ class StudyProgress:
                 bar_s, items = bar_s + inside, items + n
         for unit_id, bar in self.bars.items():
             if self.by_id[unit_id].kind == kind and self._is_main_bar(unit_id, bar):
-                fixed.append(max(0.0, self.unit_elapsed(unit_id) - bar.elapsed_s))
+                fixed.append(max(0.0, self.unit_elapsed(unit_id) - self.bar_open_s(unit_id)))
                 if bar.n > bar.initial:
                     bar_s, items = bar_s + bar.elapsed_s, items + bar.n - bar.initial
         known = self.costs.get(kind, KindCost(None, None))
@@ -243,8 +250,9 @@ class StudyProgress:
             if cost.seconds_per_item is None:
                 return None
             # no item done yet: the first one takes at least as long as the bar has been open
-            rate = max(cost.seconds_per_item, bar.elapsed_s)
-            return max(0.0, max(0, total - bar.n) * rate - bar.elapsed_s)
+            opened = self.bar_open_s(unit_id)
+            rate = max(cost.seconds_per_item, opened)
+            return max(0.0, max(0, total - bar.n) * rate - opened)
         phase = bar.remaining_s  # e.g. imagining the dataset's tactile before training
         return None if phase is None or items is None else phase + items
 
