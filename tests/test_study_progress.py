@@ -233,6 +233,17 @@ def test_on_a_terminal_the_live_lines_are_redrawn_in_place(tmp_path):
     assert "\r" not in stream.getvalue()
 
 
+def test_the_bars_of_units_side_by_side_line_up(tmp_path):
+    clock = FakeClock()
+    display, _ = make_display(True, clock)
+    for uid in ("collect:t", "evaluate:t:a"):
+        display.progress.start(uid, tmp_path / f"{uid}.json")
+        write_progress(tmp_path / f"{uid}.json", bar(3, 10, unit="ep"))
+    display.progress.poll()
+    first, second = display.live_lines()[1:]
+    assert first.index("[") == second.index("[") == len("  evaluate:t:a  ")
+
+
 def test_elsewhere_plain_lines_at_an_interval_without_control_characters(tmp_path):
     clock = FakeClock()
     display, stream = make_display(False, clock, interval=60.0)

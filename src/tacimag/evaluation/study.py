@@ -12,6 +12,10 @@ matches and redoes a unit whose inputs or configuration changed (and every unit
 downstream of it); killing a study loses at most the units in progress, and
 the commands themselves resume (collection appends, training resumes from its
 last checkpoint).
+
+Each unit's output goes to ``logs/<id>.log``; its progress bar also keeps
+``logs/<id>.progress.json`` (``tacimag.progress``), from which the console
+shows the study's progress and time left (``study_progress``).
 """
 
 from __future__ import annotations
@@ -246,11 +250,12 @@ def _run_unit(root: Path, unit: Unit, unit_hash: str, threads: int | None = None
 def run_units(root: Path, units: list[Unit], done: set[str], jobs: int = 1,
               display: StudyDisplay | None = None,
               before_start: Callable[[Unit], None] | None = None) -> None:
-    """Run the units of a plan not in ``done``, ``jobs`` at a time, each after its dependencies.
+    """Run the units of a plan not done, ``jobs`` at a time, each after its dependencies.
 
-    The console (``display``; by default on stdout) shows a ``start``/``done``
-    line per unit and, between them, the study's progress and time left.
-    ``before_start(unit)`` is called just before a unit starts.
+    The console (``display``; by default one on stdout that knows ``done``, the
+    ids already finished; a given display's progress holds them itself) shows a
+    ``start``/``done`` line per unit and, between them, the study's progress and
+    time left. ``before_start(unit)`` is called just before a unit starts.
     """
     hashes = unit_hashes(units)
     jobs = max(1, jobs)

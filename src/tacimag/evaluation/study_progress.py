@@ -281,14 +281,16 @@ class StudyProgress:
             parts.append(format_left(self.estimate()))
         return " | ".join(parts)
 
-    def unit_line(self, unit_id: str, bar_width: int | None = 20) -> str:
-        """One running unit: its bar (``bar_width`` None: none), count, time run, time left."""
+    def unit_line(self, unit_id: str, bar_width: int | None = 20, id_width: int = 0) -> str:
+        """One running unit: its bar (``bar_width`` None: none), count, time run, time left;
+        the id padded to ``id_width`` so that the bars of several units line up."""
         bar = self.bars.get(unit_id)
+        name = unit_id.ljust(id_width)
         elapsed = format_duration(self.unit_elapsed(unit_id))
         left = self.unit_left(unit_id)
         left_text = "" if left is None else f", ~{format_duration(left)} left"
         if bar is None:
-            return f"{unit_id}  starting, {elapsed} so far{left_text}"
+            return f"{name}  starting, {elapsed} so far{left_text}"
         fraction = bar.fraction
         count = f"{bar.n}/{bar.total}" if bar.total is not None else f"{bar.n}"
         count += f" {bar.unit}"
@@ -297,7 +299,7 @@ class StudyProgress:
         shown = f"{fraction:4.0%} {count}" if fraction is not None else count
         if bar_width is not None and fraction is not None:
             shown = f"{text_bar(fraction, bar_width)} {shown}"
-        return f"{unit_id}  {shown}, {elapsed} so far{left_text}"
+        return f"{name}  {shown}, {elapsed} so far{left_text}"
 
 
 class StudyDisplay:
@@ -331,7 +333,8 @@ class StudyDisplay:
     def live_lines(self) -> list[str]:
         p = self.progress
         lines = [p.overall_line()]
-        lines += ["  " + p.unit_line(uid, bar_width=20 if self.tty else None)
+        id_width = max(map(len, p.running), default=0)
+        lines += ["  " + p.unit_line(uid, 20 if self.tty else None, id_width)
                   for uid in p.running]
         return lines
 
