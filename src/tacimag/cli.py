@@ -10,6 +10,7 @@ import argparse
 import json
 import os
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 
 
@@ -42,13 +43,13 @@ def _sim_overrides(args) -> dict:
 def _episode_bar(total: int | None, desc: str):
     """A progress callback whose bar opens at the first episode: a refusal prints only
     its own line. Returns (callback, close)."""
-    from tqdm import tqdm
+    from tacimag.progress import ProgressBar
 
     bars = []
 
     def progress(n: int) -> None:
         if not bars:
-            bars.append(tqdm(total=total, desc=desc, unit="ep"))
+            bars.append(ProgressBar(total=total, desc=desc, unit="ep"))
         bars[0].update(n)
 
     def close() -> None:
@@ -301,6 +302,40 @@ def cmd_report(args) -> int:
 DEMO_TASK, DEMO_TACTILE = "sorting", ["vision", "ff_real"]
 
 
+@dataclass(frozen=True)
+class MeasuredDuration:
+    """How long a run took, and on what machine."""
+
+    minutes: float
+    cores: int
+    machine: str  # "an idle 2-core CPU machine"
+    measured: str  # when, at what commit, where it is written up
+
+
+# `tacimag demo` timed end to end, without the set-up (BENCHMARKS.md, "`make demo`, timed")
+DEMO_DURATION = {
+    "full": MeasuredDuration(8.3, 2, "an idle 2-core CPU machine",
+                             "2026-12-16, commit e95c302; BENCHMARKS.md"),
+    # no idle machine was at hand: the median of 3 runs beside other trainings (64, 101, 142 s)
+    "quick": MeasuredDuration(1.7, 2, "a 2-core CPU machine busy with other work",
+                              "2026-12-16, 1.1-2.4 min in 3 runs at load average 6-12, less "
+                              "when idle; BENCHMARKS.md"),
+}
+
+
+def demo_duration_note(quick: bool, cores: int | None, load_average: float | None) -> list[str]:
+    """What `tacimag demo` says up front about how long it takes on this kind of machine."""
+    d = DEMO_DURATION["quick" if quick else "full"]
+    lines = [f"tacimag demo{' --quick' if quick else ''}: about {d.minutes:.1f} min on "
+             f"{d.machine} (measured {d.measured})"]
+    if cores is not None and cores != d.cores:
+        lines.append(f"  this machine has {cores} cores; the figure is for {d.cores}")
+    if load_average is not None and load_average >= 1.0:
+        lines.append(f"  load average now {load_average:.1f}: other work here will make it "
+                     "slower")
+    return lines
+
+
 def cmd_demo(args) -> int:
     """The main job: the study's question on one task, small enough for 2 CPU cores.
 
@@ -315,6 +350,8 @@ def cmd_demo(args) -> int:
 
     from tacimag.evaluation.study import StudySettings, run_study
 
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
+    print("\n".join(demo_duration_note(args.quick, os.cpu_count(), load)), flush=True)
     size = "tiny" if args.quick else "quick"
     settings = StudySettings.preset(size)
     if not args.quick:
@@ -516,7 +553,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("demo", help="the main job: does touch help? sorting, vision vs "
                                     "vision + TacFF, trained live, and its report")
-    p.add_argument("--quick", action="store_true", help="a ~2-minute smoke version")
+    p.add_argument("--quick", action="store_true",
+                   help="a smoke version at the tiny study size (a few minutes)")
     p.add_argument("--out", help="study folder (default runs/demo or runs/demo-quick)")
     p.set_defaults(func=cmd_demo)
     return parser
