@@ -12,9 +12,9 @@ both checked at load (``tacimag.models.checkpoint``).
 
 from __future__ import annotations
 
-import hashlib
 from pathlib import Path
 
+from tacimag.checksum import file_sha256
 from tacimag.imagination.pretrained import load_pretrained as load_imagination
 from tacimag.models.checkpoint import (
     CheckpointError,
@@ -30,14 +30,6 @@ from tacimag.policy.tactile import ImaginedTactile, RealTactile, TactileSource
 
 KIND = "tacimag.policy"
 FORMAT_VERSION = 2  # 2: config.json sealed (version 1 folders load unchecked)
-
-
-def file_sha256(path: str | Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 def make_tactile_source(config: PolicyConfig, imagination: str | None) -> TactileSource:
