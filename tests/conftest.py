@@ -10,10 +10,8 @@ import tacimag.sim  # noqa: E402, F401
 
 @pytest.fixture
 def no_lpips_weights(tmp_path, monkeypatch):
-    """A home and torch cache without LPIPS weights: LPIPS is "not computed"."""
+    """A home without tacimag's weights folder: LPIPS is "not computed"."""
     monkeypatch.setenv("HOME", str(tmp_path / "home"))
-    monkeypatch.setenv("TORCH_HOME", str(tmp_path / "torch"))
     monkeypatch.delenv("XDG_CACHE_HOME", raising=False)
-    monkeypatch.delenv("TACIMAG_LPIPS_WEIGHTS", raising=False)
-    monkeypatch.delenv("TACIMAG_ALEXNET_WEIGHTS", raising=False)
+    monkeypatch.delenv("TACIMAG_WEIGHTS", raising=False)
     return tmp_path

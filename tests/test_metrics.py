@@ -1,5 +1,5 @@
 """Fidelity metrics: SSIM vs scikit-image, contact-region SSIM, PSNR, force cosine,
-force errors, baselines, the LPIPS paths and the report table."""
+force errors, baselines and the report table (LPIPS: tests/test_lpips.py)."""
 
 from __future__ import annotations
 
@@ -220,45 +220,6 @@ def test_baseline_shapes():
         M.baseline_predictions(train_rgb, 4, modality="tacrgb")
 
 
-# --- LPIPS ----------------------------------------------------------------------------
-def test_lpips_unavailable_gives_clear_reason(no_lpips_weights):
-    ok, reason = M.lpips_available()
-    assert not ok
-    assert "alexnet-owt-7be5be79.pth" in reason and "lpips_alex_lin.pth" in reason
-    assert str(no_lpips_weights / "torch" / "hub" / "checkpoints") in reason
-    assert "downloaded" in reason
-    a = np.zeros((1, 64, 64, 3), dtype=np.uint8)
-    with pytest.raises(RuntimeError, match="alexnet-owt-7be5be79.pth"):
-        M.lpips(a, a)
-
-
-def test_lpips_network_code_path_with_random_weights(no_lpips_weights, monkeypatch):
-    """Random weights only exercise the code; the number is not LPIPS."""
-    torch = pytest.importorskip("torch")
-    torch.manual_seed(0)
-    alex = no_lpips_weights / "torch" / "hub" / "checkpoints" / M.ALEXNET_FILE
-    alex.parent.mkdir(parents=True)
-    torch.save(M._build_alexnet().state_dict(), alex)
-    lin = no_lpips_weights / "lin.pth"
-    torch.save({f"lin{k}.model.1.weight": torch.rand(1, c, 1, 1)
-                for k, c in enumerate(M._LPIPS_CHANNELS)}, lin)
-    ok, _ = M.lpips_available()
-    assert not ok  # linear weights not yet where they are looked for
-    monkeypatch.setenv("TACIMAG_LPIPS_WEIGHTS", str(lin))
-    ok, reason = M.lpips_available()
-    assert ok and str(alex) in reason
-    rng = np.random.default_rng(10)
-    a = rng.integers(0, 256, (3, 64, 80, 3), dtype=np.uint8)
-    b = rng.integers(0, 256, (3, 64, 80, 3), dtype=np.uint8)
-    assert M.lpips(a, a) == 0.0
-    d = M.lpips_per_image(a, b, batch_size=2)
-    assert d.shape == (3,) and np.all(np.isfinite(d)) and np.all(d > 0)
-    bad = no_lpips_weights / "bad.pth"
-    torch.save({"lin0.weight": torch.rand(3)}, bad)
-    with pytest.raises(RuntimeError, match="layer 0|weights"):
-        M.lpips(a, b, lin_weights=bad)
-
-
 # --- report ---------------------------------------------------------------------------
 def test_fidelity_report_tacrgb_and_table_without_lpips(no_lpips_weights):
     bg, real1, _ = _contact_scene(48, 64)
@@ -269,7 +230,9 @@ def test_fidelity_report_tacrgb_and_table_without_lpips(no_lpips_weights):
     rep = M.fidelity_report("tacrgb", real, imagined, background=bg, train_mean=train_mean)
     json.dumps(rep, allow_nan=False)
     assert {"model", "baseline_background", "baseline_train_mean", "lpips"} <= set(rep)
-    assert rep["lpips"]["computed"] is False and "alexnet" in rep["lpips"]["reason"].lower()
+    assert rep["lpips"]["computed"] is False
+    assert "lpips_alex.safetensors" in rep["lpips"]["reason"]
+    assert "fetch-weights" in rep["lpips"]["reason"]
     assert rep["model"]["lpips"] is None
     assert rep["model"]["contact_ssim_n_frames"] == 2
     assert rep["model"]["ssim"] > rep["baseline_background"]["ssim"]

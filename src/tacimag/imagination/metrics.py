@@ -8,7 +8,7 @@ Two representations are scored:
   force MAE, contact/no-contact accuracy).
 * **TacRGB**, ``N x H x W x 3`` images (uint8, or float in [0, 1]): :func:`ssim`,
   :func:`contact_region_ssim`, :func:`psnr` and, when its weights are on this
-  machine, :func:`lpips` (AlexNet).
+  machine (``tacimag fetch-weights lpips``), :func:`lpips` (v0.1, AlexNet).
 
 :func:`baseline_predictions` gives the trivial floors ("zero force" or
 "background image", and "training mean"); :func:`nearest_neighbour_predictions`
@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import importlib.util
 import math
-import os
 from pathlib import Path
 
 import cv2
@@ -51,8 +50,11 @@ __all__ = [
     "contact_region_ssim",
     "psnr_per_image",
     "psnr",
-    "lpips_weight_candidates",
+    "DEFAULT_LPIPS_NET",
+    "LPIPS_MIN_SIDE",
     "lpips_available",
+    "lpips_size_problem",
+    "lpips_per_image",
     "lpips",
     "baseline_predictions",
     "contact_frames",
@@ -429,102 +431,73 @@ def psnr(a, b) -> float:
 
 
 # =================================================================================
-# LPIPS (AlexNet, local weights only)
+# LPIPS (v0.1, AlexNet or VGG-16; the converted weights of lpips_weights only)
 # =================================================================================
-ALEXNET_FILE = "alexnet-owt-7be5be79.pth"
-LPIPS_LIN_FILE = "lpips_alex_lin.pth"
-_LPIPS_CHANNELS = (64, 192, 384, 256, 256)
+DEFAULT_LPIPS_NET = "alex"
 # LPIPS re-normalises its [-1, 1] input with the ImageNet statistics mapped to that
 # range: shift = 2 * mean - 1, scale = 2 * std.
 _IMAGENET_MEAN = (0.485, 0.456, 0.406)
 _IMAGENET_STD = (0.229, 0.224, 0.225)
+# Smallest image side each trunk accepts: AlexNet's stride-4 conv and two 3/2 max-pools
+# leave nothing below 31 px; VGG-16's four 2x2 pools, below 16 px.
+LPIPS_MIN_SIDE = {"alex": 31, "vgg": 16}
 _LPIPS_CACHE: dict = {}
 
 
-def _torch_hub_dir() -> Path:
-    # torch.hub.get_dir()'s rule, without importing torch.
-    if os.environ.get("TORCH_HOME"):
-        return Path(os.environ["TORCH_HOME"]).expanduser() / "hub"
-    xdg = os.environ.get("XDG_CACHE_HOME")
-    base = Path(xdg).expanduser() if xdg else Path("~/.cache").expanduser()
-    return base / "torch" / "hub"
+def lpips_available(net: str = DEFAULT_LPIPS_NET, weights=None) -> tuple[bool, str]:
+    """Whether LPIPS can be computed here, and why not (or which file it would use).
 
-
-def lpips_weight_candidates() -> tuple[list[Path], list[Path]]:
-    """Where the LPIPS weights are looked for, in order (the first file found wins).
-
-    AlexNet (torchvision format): ``$TACIMAG_ALEXNET_WEIGHTS`` if set, then the torch
-    hub cache ``<hub>/checkpoints/alexnet-owt-7be5be79.pth`` with ``<hub>`` =
-    ``$TORCH_HOME/hub``, else ``$XDG_CACHE_HOME/torch/hub``, else
-    ``~/.cache/torch/hub``. LPIPS linear layers: ``$TACIMAG_LPIPS_WEIGHTS`` if set,
-    then ``~/.cache/tacimag/lpips_alex_lin.pth``.
+    Looks only at the local file (:func:`tacimag.imagination.lpips_weights.lpips_weights_path`,
+    or ``weights``); never downloads. The file's content is checked when :func:`lpips`
+    loads it.
     """
-    alex = []
-    if os.environ.get("TACIMAG_ALEXNET_WEIGHTS"):
-        alex.append(Path(os.environ["TACIMAG_ALEXNET_WEIGHTS"]).expanduser())
-    alex.append(_torch_hub_dir() / "checkpoints" / ALEXNET_FILE)
-    lin = []
-    if os.environ.get("TACIMAG_LPIPS_WEIGHTS"):
-        lin.append(Path(os.environ["TACIMAG_LPIPS_WEIGHTS"]).expanduser())
-    lin.append(Path("~/.cache/tacimag").expanduser() / LPIPS_LIN_FILE)
-    return alex, lin
+    from tacimag.imagination.lpips_weights import lpips_weights_path, lpips_weights_problem
+
+    path = Path(weights) if weights is not None else lpips_weights_path(net)
+    problem = lpips_weights_problem(net, path)
+    if problem is None and importlib.util.find_spec("torch") is None:
+        problem = "torch is not installed"
+    if problem:
+        return False, problem
+    return True, f"LPIPS v0.1 ({net}) weights {path}"
 
 
-def _resolve_lpips_files(alexnet_weights=None, lin_weights=None):
-    """(alexnet path or None, lin path or None, reason) after looking locally only."""
-    alex_c, lin_c = lpips_weight_candidates()
-    if alexnet_weights is not None:
-        alex_c = [Path(alexnet_weights)]
-    if lin_weights is not None:
-        lin_c = [Path(lin_weights)]
-    alex = next((p for p in alex_c if p.is_file()), None)
-    lin = next((p for p in lin_c if p.is_file()), None)
-    missing = []
-    if importlib.util.find_spec("torch") is None:
-        missing.append("torch is not installed")
-    if alex is None:
-        missing.append("AlexNet ImageNet weights not found (looked for "
-                       + ", ".join(str(p) for p in alex_c) + ")")
-    if lin is None:
-        missing.append("LPIPS linear-layer weights not found (looked for "
-                       + ", ".join(str(p) for p in lin_c) + ")")
-    if missing:
-        return alex, lin, "; ".join(missing) + "; nothing is downloaded at run time"
-    return alex, lin, f"AlexNet weights {alex}, LPIPS linear weights {lin}"
-
-
-def lpips_available(alexnet_weights=None, lin_weights=None) -> tuple[bool, str]:
-    """Whether LPIPS can be computed here, and why (or which files it would use).
-
-    Looks only at local files (see :func:`lpips_weight_candidates`; explicit paths
-    override the search); never downloads. The files' content is checked when
-    :func:`lpips` loads them.
-    """
-    alex, lin, reason = _resolve_lpips_files(alexnet_weights, lin_weights)
-    ok = alex is not None and lin is not None and importlib.util.find_spec("torch") is not None
-    return ok, reason
-
-
-def _build_alexnet():
+def _trunk_layers(net: str) -> list:
+    """torchvision's ``features`` of AlexNet / VGG-16 up to the last compared ReLU."""
     import torch.nn as nn
 
-    class AlexNetFeatures(nn.Module):
-        """torchvision AlexNet's convolutional trunk (same ``features.<i>`` names, the
-        final max-pool dropped); returns the ReLU outputs after conv1..conv5."""
+    if net == "alex":
+        return [nn.Conv2d(3, 64, 11, stride=4, padding=2), nn.ReLU(), nn.MaxPool2d(3, 2),
+                nn.Conv2d(64, 192, 5, padding=2), nn.ReLU(), nn.MaxPool2d(3, 2),
+                nn.Conv2d(192, 384, 3, padding=1), nn.ReLU(),
+                nn.Conv2d(384, 256, 3, padding=1), nn.ReLU(),
+                nn.Conv2d(256, 256, 3, padding=1), nn.ReLU()]
+    layers: list = []
+    c_in = 3
+    for v in (64, 64, "M", 128, 128, "M", 256, 256, 256, "M", 512, 512, 512, "M",
+              512, 512, 512):
+        if v == "M":
+            layers.append(nn.MaxPool2d(2, 2))
+        else:
+            layers += [nn.Conv2d(c_in, v, 3, padding=1), nn.ReLU()]
+            c_in = v
+    return layers
 
-        taps = (1, 4, 7, 9, 11)
+
+# features index of the ReLU after each compared layer (torchvision numbering)
+_LPIPS_TAPS = {"alex": (1, 4, 7, 9, 11), "vgg": (3, 8, 15, 22, 29)}
+
+
+def _build_trunk(net: str):
+    import torch.nn as nn
+
+    class Trunk(nn.Module):
+        """The convolutional trunk; returns the five compared ReLU outputs."""
 
         def __init__(self):
             super().__init__()
-            self.features = nn.Sequential(
-                nn.Conv2d(3, 64, kernel_size=11, stride=4, padding=2), nn.ReLU(),
-                nn.MaxPool2d(kernel_size=3, stride=2),
-                nn.Conv2d(64, 192, kernel_size=5, padding=2), nn.ReLU(),
-                nn.MaxPool2d(kernel_size=3, stride=2),
-                nn.Conv2d(192, 384, kernel_size=3, padding=1), nn.ReLU(),
-                nn.Conv2d(384, 256, kernel_size=3, padding=1), nn.ReLU(),
-                nn.Conv2d(256, 256, kernel_size=3, padding=1), nn.ReLU(),
-            )
+            self.features = nn.Sequential(*_trunk_layers(net))
+            self.taps = _LPIPS_TAPS[net]
 
         def forward(self, x):
             outs = []
@@ -534,63 +507,53 @@ def _build_alexnet():
                     outs.append(x)
             return outs
 
-    return AlexNetFeatures()
+    return Trunk()
 
 
-def _load_state(path: Path) -> dict:
-    import torch
+def _lpips_net(net: str, path: Path):
+    from tacimag.imagination.lpips_weights import load_lpips_weights
+    from tacimag.models.checkpoint import load_module_state
 
-    state = torch.load(path, map_location="cpu", weights_only=True)
-    if isinstance(state, dict) and isinstance(state.get("state_dict"), dict):
-        state = state["state_dict"]
-    if not isinstance(state, dict):
-        raise RuntimeError(f"{path}: expected a torch state dict, got {type(state).__name__}")
-    return state
-
-
-def _lin_weights(state: dict, path: Path) -> list:
-    """Five (C,) non-negative channel weights from ``lin<k>.weight`` or the lpips
-    package's ``lin<k>.model.1.weight`` (shape (1, C, 1, 1) or (C,))."""
-    out = []
-    for k, ch in enumerate(_LPIPS_CHANNELS):
-        keys = [f"lin{k}.weight", f"lin{k}.model.1.weight"]
-        key = next((key for key in keys if key in state), None)
-        if key is None:
-            raise RuntimeError(f"{path}: no linear weights for layer {k} (expected one of {keys})")
-        w = state[key].detach().float().reshape(-1)
-        if w.numel() != ch:
-            raise RuntimeError(f"{path}: {key} has {w.numel()} weights, expected {ch}")
-        out.append(w)
-    return out
-
-
-def _lpips_net(alex: Path, lin: Path):
-    key = (str(alex), alex.stat().st_mtime_ns, str(lin), lin.stat().st_mtime_ns)
+    key = (net, str(path), path.stat().st_mtime_ns)
     if key not in _LPIPS_CACHE:
-        net = _build_alexnet()
-        state = {k: v for k, v in _load_state(alex).items() if k.startswith("features.")}
-        try:
-            net.load_state_dict(state, strict=True)
-        except RuntimeError as e:
-            raise RuntimeError(f"{alex}: not a torchvision AlexNet state dict ({e})") from e
-        net.eval().requires_grad_(False)
-        _LPIPS_CACHE.clear()
-        _LPIPS_CACHE[key] = (net, _lin_weights(_load_state(lin), lin))
+        tensors = load_lpips_weights(net, path)
+        trunk = _build_trunk(net)
+        load_module_state(trunk, {k: v for k, v in tensors.items() if k.startswith("features.")},
+                          "", str(path))
+        trunk.eval().requires_grad_(False)
+        lin = [tensors[f"lin{k}.weight"] for k in range(5)]
+        for old in [k for k in _LPIPS_CACHE if k[0] == net]:  # one network per backbone
+            del _LPIPS_CACHE[old]
+        _LPIPS_CACHE[key] = (trunk, lin)
     return _LPIPS_CACHE[key]
 
 
-def lpips_per_image(a, b, *, alexnet_weights=None, lin_weights=None,
+def lpips_size_problem(shape, net: str = DEFAULT_LPIPS_NET) -> str | None:
+    """None when images of ``shape`` (``(..., H, W, 3)``) fit ``net``, else why not."""
+    h, w = shape[-3], shape[-2]
+    low = LPIPS_MIN_SIDE[net]
+    if min(h, w) < low:
+        return f"images of {h} x {w} px are smaller than LPIPS ({net}) accepts ({low} px a side)"
+    return None
+
+
+def lpips_per_image(a, b, *, net: str = DEFAULT_LPIPS_NET, weights=None,
                     batch_size: int = 16) -> np.ndarray:
     """LPIPS of each image pair, ``(N,)`` (see :func:`lpips`)."""
-    alex, lin, reason = _resolve_lpips_files(alexnet_weights, lin_weights)
-    if alex is None or lin is None or importlib.util.find_spec("torch") is None:
+    from tacimag.imagination.lpips_weights import lpips_weights_path
+
+    ok, reason = lpips_available(net, weights)
+    if not ok:
         raise RuntimeError(f"LPIPS unavailable: {reason}")
     import torch
 
     a, b = _image_pair(a, b)
     if a.shape[-1] != 3:
         raise ValueError(f"LPIPS needs RGB images, got {a.shape[-1]} channels")
-    net, lin_w = _lpips_net(alex, lin)
+    problem = lpips_size_problem(a.shape, net)
+    if problem:
+        raise ValueError(problem)
+    trunk, lin = _lpips_net(net, Path(weights) if weights is not None else lpips_weights_path(net))
     shift = torch.tensor([2 * m - 1 for m in _IMAGENET_MEAN]).view(1, 3, 1, 1)
     scale = torch.tensor([2 * s for s in _IMAGENET_STD]).view(1, 3, 1, 1)
 
@@ -601,10 +564,10 @@ def lpips_per_image(a, b, *, alexnet_weights=None, lin_weights=None,
     out = []
     with torch.inference_mode():
         for s in range(0, len(a), batch_size):
-            fa = net(prep(a[s:s + batch_size]))
-            fb = net(prep(b[s:s + batch_size]))
+            fa = trunk(prep(a[s:s + batch_size]))
+            fb = trunk(prep(b[s:s + batch_size]))
             total = 0.0
-            for xa, xb, w in zip(fa, fb, lin_w, strict=True):
+            for xa, xb, w in zip(fa, fb, lin, strict=True):
                 na = xa / (xa.pow(2).sum(dim=1, keepdim=True).sqrt() + 1e-10)
                 nb = xb / (xb.pow(2).sum(dim=1, keepdim=True).sqrt() + 1e-10)
                 d = (na - nb).pow(2) * w.view(1, -1, 1, 1)
@@ -613,24 +576,26 @@ def lpips_per_image(a, b, *, alexnet_weights=None, lin_weights=None,
     return np.concatenate(out)
 
 
-def lpips(a, b, *, alexnet_weights=None, lin_weights=None, batch_size: int = 16) -> float:
-    """Mean LPIPS (AlexNet, linear-calibrated) over a batch of image pairs.
+def lpips(a, b, *, net: str = DEFAULT_LPIPS_NET, weights=None, batch_size: int = 16) -> float:
+    """Mean LPIPS (v0.1: ImageNet trunk, linear-calibrated) over a batch of image pairs.
 
-    Definition: images in [0, 1] are mapped to [-1, 1] and re-normalised with the
-    ImageNet statistics in that range (``(x - (2 mean - 1)) / (2 std)``); the ReLU
-    outputs after AlexNet's conv1..conv5 are unit-normalised along the channel axis
-    (``f / (||f||_2 + 1e-10)``); per layer, the squared difference of the two images'
-    normalised features is weighted per channel by the LPIPS linear (1 x 1, no bias)
-    weights and summed over channels, then averaged over the spatial positions; the
-    five layer values are summed. The result is the mean over the batch. No
-    resizing is done. Weights are read only from local files
-    (:func:`lpips_weight_candidates`) with ``torch.load(..., weights_only=True)``.
+    Definition (as the ``lpips`` package computes it): images in [0, 1] are mapped to
+    [-1, 1] and re-normalised with the ImageNet statistics in that range
+    (``(x - (2 mean - 1)) / (2 std)``); the ReLU outputs of five layers of the trunk
+    (AlexNet's conv1..conv5, or VGG-16's relu1_2, 2_2, 3_3, 4_3, 5_3) are unit-normalised
+    along the channel axis (``f / (||f||_2 + 1e-10)``); per layer, the squared difference
+    of the two images' normalised features is weighted per channel by the LPIPS linear
+    (1 x 1, no bias) weights and summed over channels, then averaged over the spatial
+    positions; the five layer values are summed. The result is the mean over the batch.
+    No resizing is done; each side must be at least :data:`LPIPS_MIN_SIDE` px. Weights:
+    the converted safetensors file only (``tacimag fetch-weights lpips``; ``weights``
+    overrides the path), refused unless it holds the pinned tensors.
 
     Raises:
         RuntimeError: the weights (or torch) are not available, with the reason.
+        CheckpointError: the weights file is damaged or holds other weights.
     """
-    return float(lpips_per_image(a, b, alexnet_weights=alexnet_weights,
-                                 lin_weights=lin_weights, batch_size=batch_size).mean())
+    return float(lpips_per_image(a, b, net=net, weights=weights, batch_size=batch_size).mean())
 
 
 # =================================================================================
@@ -984,7 +949,9 @@ def fidelity_report(modality: str, real, imagined, background=None, train_mean=N
             relative rule (5 % of the max real cell magnitude); the threshold is
             derived from ALL of ``real`` so it is the same for every row, the
             contact-frame rows included.
-        compute_lpips: set False to skip LPIPS even when its weights exist.
+        compute_lpips: set False to skip LPIPS even when its weights exist. LPIPS (v0.1,
+            AlexNet) is TacRGB's only; for TacFF it is "not applicable" (a 10 x 14 force
+            field is not an image an ImageNet network has features for).
 
     Contact frames are those of :func:`contact_frames` (decided on ``real``); every
     row is computed again over them, with the same definitions (so on them
@@ -994,8 +961,8 @@ def fidelity_report(modality: str, real, imagined, background=None, train_mean=N
         JSON-ready dict (NaN becomes None): ``{"modality", "n_frames", "settings",
         "model": {...}, "baseline_zero" (TacFF) or "baseline_background" (TacRGB):
         {...}, "baseline_train_mean": {...}, "baseline_nn": {...}, "lpips":
-        {"computed": bool, "reason": str}, "contact": {"n_frames", "rule", "model":
-        {...}, "baselines": {name: {...}}, "compared_with": [names]},
+        {"computed": bool, "reason": str (, "net": "alex" when computed)}, "contact":
+        {"n_frames", "rule", "model": {...}, "baselines": {name: {...}}, "compared_with": [names]},
         "beats_baselines_on_contact": {metric: bool or None}}``; the last is
         :func:`beats_baselines` of the contact-frame model row against the
         training-mean and nearest-neighbour rows (those present).
@@ -1042,7 +1009,9 @@ def fidelity_report(modality: str, real, imagined, background=None, train_mean=N
         rule = (f"real total normal force > {float(contact_threshold_n):g} N "
                 "(normal channel summed over the cells)")
     else:
-        ok, reason = lpips_available()
+        ok, reason = lpips_available(DEFAULT_LPIPS_NET)
+        if ok and lpips_size_problem(real.shape, DEFAULT_LPIPS_NET):
+            ok, reason = False, lpips_size_problem(real.shape, DEFAULT_LPIPS_NET)
         use = ok and compute_lpips
         if ok and not compute_lpips:
             reason = "skipped (compute_lpips=False)"
@@ -1057,6 +1026,8 @@ def fidelity_report(modality: str, real, imagined, background=None, train_mean=N
             report[name] = _tacrgb_row(values)
             contact_rows[name] = _tacrgb_row(values, idx)
         report["lpips"] = {"computed": bool(use), "reason": reason}
+        if use:
+            report["lpips"]["net"] = DEFAULT_LPIPS_NET
         rule = (f"some pixel of the real image departs from the background by > "
                 f"{float(pixel_threshold):g}/255 in a channel, as for contact SSIM")
     if nn_info is not None:
