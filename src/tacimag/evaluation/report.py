@@ -839,7 +839,8 @@ def fidelity_summary_table(study: Study) -> Table:
              "Ours: the imagination model on the held-out (validation) episodes of the task's "
              "dataset, from the model folder's metrics.json (tacimag eval-imagination). TacFF "
              "cosine: mean per-cell force-direction cosine over the real contact cells; SSIM "
-             "over the whole image; LPIPS with AlexNet.",
+             "over the whole image; LPIPS v0.1 with AlexNet (the lpips package's linear "
+             "layers; weights from tacimag fetch-weights lpips), TacRGB only.",
              f"{PAPER}: the paper's Table III; its average is over its six tasks."]
     notes += marks.notes("LPIPS not computed")
     return Table("Imagination fidelity per task (the paper's Table III).", columns, rows,
