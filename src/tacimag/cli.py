@@ -296,6 +296,33 @@ def cmd_evaluate(args) -> int:
     return 0
 
 
+def cmd_serve(args) -> int:
+    """Serve a policy run until Ctrl-C (``tacimag.policy.server``)."""
+    import logging
+
+    from tacimag.policy.server import TOKEN_ENV, PolicyServer, ServeConfig
+
+    token = args.token if args.token is not None else os.environ.get(TOKEN_ENV) or None
+    config = ServeConfig(host=args.host, port=args.port, token=token,
+                         max_frame_bytes=args.max_frame_bytes, max_sessions=args.max_sessions)
+    config.validate()  # before the run is loaded
+    server = PolicyServer.from_run(args.run, config, weights=args.weights)
+    logging.basicConfig(format="%(asctime)s %(message)s", level=logging.WARNING)
+    logging.getLogger("tacimag.serve").setLevel(logging.INFO)
+
+    def ready(url: str) -> None:
+        keys = ", ".join(server.spec)
+        access = "token required" if token else "no token"
+        print(f"serving {args.run} ({server.policy.config.tactile}; reads {keys}) at {url} "
+              f"({access}; Ctrl-C stops)", flush=True)
+
+    try:
+        server.serve_forever(ready)
+    except KeyboardInterrupt:
+        print("stopped", flush=True)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="tacimag",
@@ -384,8 +411,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_evaluate)
 
+    p = sub.add_parser("serve", help="serve a policy run over websockets (msgpack) to a robot")
+    p.add_argument("--run", required=True, help="policy run folder (the --out of train-policy)")
+    p.add_argument("--weights", help="a checkpoint's policy.safetensors (default: the newest)")
+    p.add_argument("--host", default="127.0.0.1",
+                   help="address to bind (default 127.0.0.1; any other needs a token)")
+    p.add_argument("--port", type=int, default=8765, help="port (0: any free one)")
+    p.add_argument("--token", help="token every client must present (default: the "
+                                   "TACIMAG_TOKEN environment variable, which ps cannot show)")
+    p.add_argument("--max-frame-bytes", type=int,
+                   help="largest request accepted (default: twice an observation, + 64 KiB)")
+    p.add_argument("--max-sessions", type=int, default=16, help="clients served at once")
+    p.set_defaults(func=cmd_serve)
+
     p = sub.add_parser("bench", help="benchmarks")
-    p.add_argument("what", choices=["sim", "imagination", "policy"])
+    p.add_argument("what", choices=["sim", "imagination", "policy", "serve"])
     p.add_argument("--task", default="pih")
     p.add_argument("--preset", default="quick", choices=["quick", "paper", "all"])
     p.add_argument("--steps", type=int, default=400)

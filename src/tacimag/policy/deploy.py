@@ -9,11 +9,17 @@ Action chunking: with an empty queue the runner stacks the last ``n_obs_steps``
 observations (the first one repeated at the start of an episode), predicts
 ``horizon`` actions starting at the current step and queues the first
 ``n_action_steps``; each ``act`` pops one.
+
+Several runners may share one policy (the policy server keeps one runner per
+client session): each has its own history, queue and generator, and
+``model_lock`` (any context manager; none by default) serialises their model
+queries, since the sampler's timestep state lives on the shared policy.
 """
 
 from __future__ import annotations
 
 from collections import deque
+from contextlib import AbstractContextManager, nullcontext
 from pathlib import Path
 
 import numpy as np
@@ -25,9 +31,11 @@ from tacimag.policy.tactile import strip_tactile
 
 
 class PolicyRunner:
-    def __init__(self, policy: DiffusionPolicy, seed: int = 0):
+    def __init__(self, policy: DiffusionPolicy, seed: int = 0,
+                 model_lock: AbstractContextManager | None = None):
         self.policy = policy.eval()
         self.seed = seed
+        self.model_lock = model_lock if model_lock is not None else nullcontext()
         self.keys = policy.observation_keys
         self.reset()
 
@@ -72,6 +80,7 @@ class PolicyRunner:
     def act(self, obs: dict) -> np.ndarray:
         self._observe(obs)
         if not self.queue:
-            chunk = self.predict_chunk()
+            with self.model_lock:
+                chunk = self.predict_chunk()
             self.queue.extend(chunk[: self.policy.config.n_action_steps])
         return np.clip(self.queue.popleft(), -1.0, 1.0)
