@@ -387,3 +387,14 @@ def test_cli_serve_prints_its_address_and_stops_on_ctrl_c(runs, capsys):
     out = capsys.readouterr().out
     assert f"at ws://127.0.0.1:{port} (no token; Ctrl-C stops)" in out and "stopped" in out
     assert acted == [(6,)]
+
+
+def test_bench_serve_measures_remote_against_in_process(runs):
+    from tacimag.policy.bench import bench_serve_one, format_bench_serve
+
+    row = bench_serve_one(load_policy(runs["vision"]), {"run": "tiny"}, repeats=2, clients=2,
+                          queries_per_client=1)
+    assert row["remote_query_ms"] > 0 and row["in_process_query_ms"] > 0
+    assert row["queries_per_s_1_client"] > 0 and row["queries_per_s_2_clients"] > 0
+    assert row["request_bytes"] > 96 * 96 * 3  # the camera frame travels whole
+    assert "tiny" in format_bench_serve([row])

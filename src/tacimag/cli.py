@@ -149,6 +149,15 @@ def cmd_bench(args) -> int:
         rows = bench_policy(presets=presets)
         print(json.dumps(rows, indent=2) if args.json else format_bench_policy(rows))
         return 0
+    if args.what == "serve":
+        from tacimag.models.validation import check_int
+        from tacimag.policy.bench import bench_serve, format_bench_serve
+
+        check_int("clients", args.clients, 1)
+        presets = ("quick", "paper") if args.preset == "all" else (args.preset,)
+        rows = bench_serve(presets=presets, run=args.run, clients=args.clients)
+        print(json.dumps(rows, indent=2) if args.json else format_bench_serve(rows))
+        return 0
     raise ValueError(f"unknown benchmark {args.what!r}")
 
 
@@ -429,6 +438,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--task", default="pih")
     p.add_argument("--preset", default="quick", choices=["quick", "paper", "all"])
     p.add_argument("--steps", type=int, default=400)
+    p.add_argument("--run", help="serve: benchmark this policy run (default: synthetic "
+                                 "vision and ff_imag policies of the preset's shapes)")
+    p.add_argument("--clients", type=int, default=4, help="serve: concurrent clients")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_bench)
 

@@ -11,12 +11,19 @@ A *query* is what a robot pays every ``n_action_steps`` control steps: imagine
 the tactile of the 2 observation steps (``*_imag``), encode, and denoise the
 16-step action sequence — 10 DDIM steps (ours, the paper's setting) or 100
 DDPM steps (what the paper authors' code runs).
+
+``tacimag bench serve``: the same query through ``tacimag serve`` on
+localhost (server thread and client in this process) against the in-process
+``PolicyRunner``, and the server's throughput with several clients at once.
 """
 
 from __future__ import annotations
 
 import copy
+import threading
+import time
 
+import numpy as np
 import torch
 from diffusers import DDPMScheduler
 
@@ -152,4 +159,134 @@ def format_bench_policy(rows: list[dict]) -> str:
         lines.append(f"{r['preset']:<7}{r['tactile']:<10}{r['params_m']:>10.2f}"
                      f"{r['train_step_ms']:>12.0f}{'-' if pre is None else f'{pre:.1f}':>15}"
                      f"{r['query_ms_ddim10']:>14.1f}{r['query_ms_ddpm100']:>15.1f}")
+    return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------- bench serve
+def _serve_obs(spec: dict, rng: np.random.Generator) -> dict[str, np.ndarray]:
+    """A random observation that meets a server's contract (``observation_spec``)."""
+    out = {}
+    for key, want in spec.items():
+        if want.dtype == "uint8":
+            out[key] = rng.integers(0, 256, want.shape, dtype=np.uint8)
+        else:
+            out[key] = rng.uniform(-0.05, 0.05, want.shape).astype(want.dtype)
+    return out
+
+
+def _client_throughput(url: str, obs: dict, clients: int, queries: int,
+                       n_action_steps: int) -> float:
+    """Model queries per second with ``clients`` sessions at once, each running
+    ``queries`` episodes of one query and ``n_action_steps - 1`` queued steps."""
+    from tacimag.policy.client import RemotePolicy
+
+    policies = [RemotePolicy(url) for _ in range(clients)]
+    start = threading.Barrier(clients + 1)
+
+    def work(policy):
+        start.wait()
+        for _ in range(queries):
+            policy.reset()
+            for _ in range(n_action_steps):
+                policy.act(obs)
+
+    threads = [threading.Thread(target=work, args=(p,)) for p in policies]
+    for thread in threads:
+        thread.start()
+    start.wait()
+    began = time.perf_counter()
+    for thread in threads:
+        thread.join()
+    seconds = time.perf_counter() - began
+    for policy in policies:
+        policy.close()
+    return clients * queries / seconds
+
+
+def bench_serve_one(policy: DiffusionPolicy, label: dict, repeats: int = 20, clients: int = 4,
+                    queries_per_client: int = 6) -> dict:
+    """Round trips through ``tacimag serve`` on localhost against the in-process runner.
+
+    Batch 1, one torch thread. Each repeat runs one episode of ``n_action_steps``
+    control steps in process and then remotely: the first step is a *query*
+    (the model runs), the others *steps* (a queued action is popped), so a
+    remote step is the serving path alone: request packed, sent, checked
+    against the contract, answered, unpacked. A remote query runs that same
+    path around the same model call, hence ``overhead_ms`` = remote step minus
+    in-process step (medians). ``query_difference_ms``, the difference of the
+    query medians, says the same where the machine is quiet; under load the
+    model's own spread swamps it.
+    """
+    from tacimag.policy.client import RemotePolicy
+    from tacimag.policy.deploy import PolicyRunner
+    from tacimag.policy.protocol import PROTOCOL_VERSION, pack
+    from tacimag.policy.server import PolicyServer, ServeConfig
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # as bench policy's queries: batch 1, one thread
+    server = PolicyServer(policy, ServeConfig(port=0))
+    n_steps = policy.config.n_action_steps
+    try:
+        url = server.start()
+        obs = _serve_obs(server.spec, np.random.default_rng(0))
+        local, remote = PolicyRunner(policy), RemotePolicy(url)
+        timings: dict[str, list[float]] = {k: [] for k in ("local_query", "remote_query",
+                                                           "local_step", "remote_step")}
+        for i in range(repeats + 1):  # the first episode of each warms up
+            for name, runner in (("local", local), ("remote", remote)):
+                runner.reset()
+                for step in range(n_steps):
+                    began = time.perf_counter()
+                    runner.act(obs)
+                    if i:
+                        phase = "query" if step == 0 else "step"
+                        timings[f"{name}_{phase}"].append(time.perf_counter() - began)
+        remote.close()
+        ms = {k: float(1e3 * np.median(v)) for k, v in timings.items()}
+        row = {**label, "torch_threads": 1, "repeats": repeats,
+               "request_bytes": len(pack({"version": PROTOCOL_VERSION, "kind": "act",
+                                          "obs": obs})),
+               "in_process_query_ms": ms["local_query"], "remote_query_ms": ms["remote_query"],
+               "query_difference_ms": ms["remote_query"] - ms["local_query"],
+               "in_process_step_ms": ms["local_step"], "remote_step_ms": ms["remote_step"],
+               "overhead_ms": ms["remote_step"] - ms["local_step"],
+               "clients": clients, "n_action_steps": n_steps}
+        row["queries_per_s_1_client"] = _client_throughput(url, obs, 1, queries_per_client,
+                                                           n_steps)
+        row[f"queries_per_s_{clients}_clients"] = _client_throughput(
+            url, obs, clients, queries_per_client, n_steps)
+        row[f"actions_per_s_{clients}_clients"] = (row[f"queries_per_s_{clients}_clients"]
+                                                  * n_steps)
+    finally:
+        server.stop()
+        torch.set_num_threads(threads)
+    return row
+
+
+def bench_serve(tactiles=("vision", "ff_imag"), presets=("quick",), run: str | None = None,
+                clients: int = 4) -> list[dict]:
+    """``bench_serve_one`` for synthetic untrained policies of the presets' shapes, or a run."""
+    if run is not None:
+        from tacimag.policy.pretrained import load_policy
+
+        policy = load_policy(run)
+        return [bench_serve_one(policy, {"run": str(run), "tactile": policy.config.tactile},
+                                clients=clients)]
+    return [bench_serve_one(_policy(t, p), {"preset": p, "tactile": t}, clients=clients)
+            for p in presets for t in tactiles]
+
+
+def format_bench_serve(rows: list[dict]) -> str:
+    n = rows[0]["clients"]
+    lines = [f"{'what':<16}{'request':>9}{'query local':>13}{'query remote':>14}"
+             f"{'step local':>12}{'step remote':>13}{'overhead':>10}{'q/s 1 client':>14}"
+             f"{f'q/s {n} clients':>16}   (ms, medians, batch 1, 1 torch thread; step: a "
+             "queued action; overhead: remote minus local step; q/s: model queries per second)"]
+    for r in rows:
+        what = r.get("run") or f"{r['preset']} {r['tactile']}"
+        lines.append(f"{what:<16}{r['request_bytes'] / 1024:>7.1f}kB"
+                     f"{r['in_process_query_ms']:>13.1f}{r['remote_query_ms']:>14.1f}"
+                     f"{r['in_process_step_ms']:>12.2f}{r['remote_step_ms']:>13.2f}"
+                     f"{r['overhead_ms']:>10.2f}{r['queries_per_s_1_client']:>14.1f}"
+                     f"{r[f'queries_per_s_{n}_clients']:>16.1f}")
     return "\n".join(lines)
