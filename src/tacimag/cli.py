@@ -177,10 +177,23 @@ def cmd_train_imagination(args) -> int:
 
 
 def cmd_eval_imagination(args) -> int:
-    from tacimag.evaluation.fidelity import evaluate_imagination, print_report
+    from tacimag.evaluation.fidelity import DEFAULT_SAMPLES, evaluate_imagination, print_report
 
+    compare = None
+    if args.compare_steps is not None:
+        compare = []
+        for part in _csv(args.compare_steps):
+            try:
+                compare.append(int(part))
+            except ValueError:
+                raise ValueError(f"--compare-steps takes DDIM step counts separated by commas "
+                                 f"(e.g. 1,2,4,10), got {args.compare_steps!r}") from None
+        if not compare:
+            raise ValueError("--compare-steps needs at least one step count (e.g. 1,2,4,10)")
     report = evaluate_imagination(args.model, args.data, split=args.split, out=args.out,
-                                  max_frames=args.max_frames)
+                                  max_frames=args.max_frames,
+                                  samples=DEFAULT_SAMPLES if args.samples is None else args.samples,
+                                  num_steps=args.num_steps, compare_steps=compare)
     print(print_report(report, args.json))
     return 0
 
@@ -357,7 +370,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--data", required=True)
     p.add_argument("--split", default="val", choices=["val", "train", "all"])
     p.add_argument("--out", help="folder for metrics.json, metrics.md, figures (default: model)")
-    p.add_argument("--max-frames", type=int)
+    p.add_argument("--max-frames", type=int,
+                   help="score at most this many frames, evenly spaced over the split")
+    p.add_argument("--samples", type=int,
+                   help="imagined samples per frame for the uncertainty metrics (contact "
+                        "calibration, spread vs error); 1 turns them off (default 8)")
+    p.add_argument("--num-steps", type=int,
+                   help="DDIM denoising steps (default: the model's, 10)")
+    p.add_argument("--compare-steps", metavar="LIST",
+                   help="also tabulate fidelity and batch-1 latency per number of DDIM "
+                        "steps, e.g. 1,2,4,10")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_eval_imagination)
 

@@ -9,12 +9,22 @@ nearest), over all frames and over the contact frames only, and draws:
 * ``samples.png``: real vs imagined across the contact phases of held-out
   episodes (TacRGB images; TacFF as heat map plus shear arrows);
 * ``denoising.png``: one sample's denoising sequence from noise (k = 100) to the
-  result (k = 0), as the paper's Fig. 3B.
+  result (k = 0), as the paper's Fig. 3B;
+* ``reliability.png`` (with K >= 2 samples per frame): the reliability diagram
+  of the TacFF contact probability and the per-frame spread against the error.
+
+With ``samples`` K >= 2 (default 8) every frame is imagined K times in one batch;
+the fidelity rows score the first sample of each frame (one draw, as the policy
+gets), and ``metrics.json["uncertainty"]`` scores the K samples' spread
+(:func:`tacimag.imagination.metrics.uncertainty_report`). ``compare_steps``
+adds a few-step table (``metrics.json["few_step"]``): single-draw fidelity and
+batch-1 latency (one torch thread) per number of DDIM steps.
 """
 
 from __future__ import annotations
 
 import json
+import time
 from pathlib import Path
 
 import cv2
@@ -25,12 +35,15 @@ from tacimag.data.frames import load_frames, split_episodes, state_vector
 from tacimag.data.store import DatasetError, EpisodeStore
 from tacimag.evaluation.video import force_field_image
 from tacimag.imagination import metrics
-from tacimag.imagination.model import TactileImagination
+from tacimag.imagination.model import ImaginedSamples, TactileImagination, check_num_steps
 from tacimag.imagination.pretrained import load_pretrained, read_model_config
 from tacimag.imagination.train import sensor_background
 from tacimag.models.checkpoint import CheckpointError, write_json
+from tacimag.models.validation import check_int
 
 PANEL_HEIGHT = 120
+DEFAULT_SAMPLES = 8  # imagined samples per frame for the uncertainty metrics
+LATENCY_REPEATS = 30  # batch-1 imagine() calls per step count; the median is reported
 
 
 def check_model_matches_data(model: TactileImagination, store: EpisodeStore) -> None:
@@ -105,13 +118,13 @@ def pick_contact_phases(frames: dict, target: np.ndarray, modality: str, backgro
     return picks, captions
 
 
-def denoising_figure(model: TactileImagination, obs: dict, real: np.ndarray, seed: int = 0
-                     ) -> np.ndarray:
+def denoising_figure(model: TactileImagination, obs: dict, real: np.ndarray, seed: int = 0,
+                     num_steps: int | None = None) -> np.ndarray:
     generator = torch.Generator().manual_seed(seed)
     batch = {k: torch.as_tensor(np.asarray(v[:1])) for k, v in obs.items()}
     with torch.no_grad():
         cond = model.condition(batch)
-        _, sequence = model.sample(cond, generator=generator, return_sequence=True)
+        _, sequence = model.sample(cond, num_steps, generator=generator, return_sequence=True)
         images = [(k, model.unnormalize_target(x).cpu().numpy()[0]) for k, x in sequence]
     modality = model.spec.modality
     max_force = float(np.abs(real).max()) if modality == "tacff" else 0.0
@@ -155,11 +168,165 @@ def nearest_neighbour_baseline(store: EpisodeStore, camera_key: str, state_keys,
     return prediction, info
 
 
+def reliability_figure(unc: dict, frame_spread: np.ndarray, frame_error: np.ndarray,
+                       path: Path, title: str) -> Path:
+    """Reliability diagram of the contact probability (TacFF) beside a scatter of the
+    per-frame spread against the per-frame error of the sample mean (log axes)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    contact = unc["contact"]
+    panels = 2 if contact.get("computed") else 1
+    fig = Figure(figsize=(4.2 * panels, 4.0), dpi=100)
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(1, panels, squeeze=False)[0]
+    if contact.get("computed"):
+        ax = axes[0]
+        bins = [b for b in contact["bins"] if b["count"]]
+        width = 1.0 / contact["n_bins"]
+        ax.bar([b["lower"] + width / 2 for b in bins], [b["observed_frequency"] for b in bins],
+               width * 0.9, color="#90cdf4", edgecolor="#2b6cb0", label="observed frequency")
+        ax.plot([b["mean_probability"] for b in bins], [b["observed_frequency"] for b in bins],
+                "o", color="#c53030", label="bin mean probability")
+        for b in bins:
+            ax.annotate(str(b["count"]), (b["lower"] + width / 2, b["observed_frequency"]),
+                        textcoords="offset points", xytext=(0, 4), ha="center", fontsize=7)
+        ax.plot([0, 1], [0, 1], "--", color="#555", linewidth=0.8, label="perfect calibration")
+        ax.set_xlim(0, 1)
+        ax.set_ylim(0, 1.08)
+        ax.set_xlabel("imagined contact probability", fontsize=8)
+        ax.set_ylabel("fraction of frames in real contact", fontsize=8)
+        ax.set_title(f"contact: ECE {contact['ece']:.3f} ({contact['n_bins']} bins, "
+                     f"{contact['n_frames']} frames)", fontsize=9)
+        ax.legend(fontsize=7, loc="upper left")
+    ax = axes[-1]
+    se = unc["spread_error"]
+    floor = 1e-6  # log axes: frames with zero spread or error sit on the floor
+    ax.scatter(np.maximum(frame_spread, floor), np.maximum(frame_error, floor), s=6,
+               alpha=0.6, color="#2f855a")
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    rho = se.get("spearman")
+    ax.set_title(f"spread vs error: Spearman {rho:.3f}" if rho is not None
+                 else "spread vs error: Spearman n/a", fontsize=9)
+    ax.set_xlabel(f"per-frame spread over {unc['samples']} samples ({se['unit']})", fontsize=8)
+    ax.set_ylabel(f"per-frame MAE of the sample mean ({se['unit']})", fontsize=8)
+    for a in axes:
+        a.tick_params(labelsize=7)
+    fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    fig.savefig(path)
+    return path
+
+
+def interleaved_latency(model: TactileImagination, obs: dict, steps: list[int],
+                        repeats: int = LATENCY_REPEATS, warmup: int = 2) -> dict[int, dict]:
+    """Batch-1 :meth:`TactileImagination.imagine` wall time per number of DDIM steps,
+    one torch thread, the step counts interleaved round by round (so that a change
+    in the machine's load hits them all alike).
+
+    Returns ``{n: {"median_ms", "ratio_to_reference"}}``; the ratio is the median
+    over rounds of ``time(n) / time(max(steps))`` within the same round. Key
+    ``"conditioning"``: ``{"median_ms"}`` of the camera and proprio encoding alone
+    (:meth:`TactileImagination.condition`), the part no step count removes.
+    """
+    reference = max(steps)
+    times = {n: [] for n in steps}
+    conditioning = []
+    tensors = {k: torch.as_tensor(np.asarray(v)) for k, v in obs.items()}
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # a batch-1 query: one thread, as the benchmarks time it
+    try:
+        for n in steps:
+            for _ in range(warmup):
+                model.imagine(obs, n)
+        for _ in range(repeats):
+            for n in steps:
+                start = time.perf_counter()
+                model.imagine(obs, n)
+                times[n].append(time.perf_counter() - start)
+            start = time.perf_counter()
+            with torch.no_grad():
+                model.condition(tensors)
+            conditioning.append(time.perf_counter() - start)
+    finally:
+        torch.set_num_threads(threads)
+    ref = np.asarray(times[reference])
+    out: dict = {n: {"median_ms": 1e3 * float(np.median(times[n])),
+                     "ratio_to_reference": float(np.median(np.asarray(times[n]) / ref))}
+                 for n in steps}
+    out["conditioning"] = {"median_ms": 1e3 * float(np.median(conditioning))}
+    return out
+
+
+def few_step_table(model: TactileImagination, frames: dict, real: np.ndarray,
+                   steps: list[int], *, background=None, seed: int = 0,
+                   latency_repeats: int = LATENCY_REPEATS) -> dict:
+    """Single-draw fidelity and batch-1 latency per number of DDIM steps.
+
+    Every step count imagines every frame once from the same initial noise
+    (``seed``) and is scored as the model row of the fidelity report (over all
+    frames; LPIPS skipped). Latency: :func:`interleaved_latency` of one
+    :meth:`TactileImagination.imagine` call on one held-out frame (encoder, DDIM,
+    un-normalisation). Deltas and ratios are against the largest step count in
+    ``steps`` (the reference).
+    """
+    mod = model.spec.modality
+    names = metrics.FEW_STEP_METRICS[mod]
+    rows = []
+    for n in steps:
+        imagined = model.imagine_dataset(frames, 1, seed, n, batch_size=64)[:, 0]
+        scored = metrics.fidelity_report(mod, real, imagined, background=background,
+                                         compute_lpips=False)["model"]
+        rows.append({"num_steps": n, **{k: scored.get(k) for k in names}})
+    one = {k: frames[k][:1] for k in model.required_keys}
+    latency = interleaved_latency(model, one, steps, latency_repeats)
+    reference = max(rows, key=lambda r: r["num_steps"])
+    headline = names[0]
+    for r in rows:
+        ref, value = reference[headline], r[headline]
+        r[f"{headline}_minus_reference"] = (None if ref is None or value is None
+                                            else value - ref)
+        r["latency_ms_b1_1thread"] = latency[r["num_steps"]]["median_ms"]
+        r["latency_ratio_to_reference"] = latency[r["num_steps"]]["ratio_to_reference"]
+    return {"modality": mod, "steps": [r["num_steps"] for r in rows],
+            "reference_steps": reference["num_steps"],
+            "headline_metric": headline, "n_frames": len(real), "seed": seed,
+            "latency": {"batch": 1, "torch_threads": 1, "repeats": latency_repeats,
+                        "statistic": "median, step counts interleaved round by round; ratio: "
+                                     "median of the per-round ratios",
+                        "call": "TactileImagination.imagine",
+                        "conditioning_ms": latency["conditioning"]["median_ms"]},
+            "rows": rows}
+
+
+def _check_eval_options(model: TactileImagination, samples: int, num_steps: int | None,
+                        compare_steps, max_frames: int | None) -> list[int]:
+    check_int("samples", samples, 1)
+    total = model.config.num_train_timesteps
+    if num_steps is not None:
+        check_num_steps(num_steps, total)
+    if max_frames is not None:
+        check_int("max_frames", max_frames, 1)
+    steps = sorted(set(compare_steps or ()))
+    for n in steps:
+        check_num_steps(n, total)
+    return steps
+
+
 def evaluate_imagination(model_dir: str, data: str, split: str = "val", out: str | None = None,
-                         max_frames: int | None = None, seed: int = 0) -> dict:
-    """Score a model on a split of ``data``; writes metrics.json, metrics.md and the figures."""
+                         max_frames: int | None = None, seed: int = 0,
+                         samples: int = DEFAULT_SAMPLES, num_steps: int | None = None,
+                         compare_steps=None) -> dict:
+    """Score a model on a split of ``data``; writes metrics.json, metrics.md and the figures.
+
+    ``samples``: imagined samples per frame (>= 2 adds the uncertainty metrics and
+    ``reliability.png``); ``num_steps``: DDIM steps (default: the model's);
+    ``compare_steps``: step counts for the few-step table (none by default).
+    """
     meta = read_model_config(model_dir)
     model = load_pretrained(model_dir)
+    steps = _check_eval_options(model, samples, num_steps, compare_steps, max_frames)
     store = EpisodeStore.open(data)
     check_model_matches_data(model, store)
     if split not in ("val", "train", "all"):
@@ -174,7 +341,9 @@ def evaluate_imagination(model_dir: str, data: str, split: str = "val", out: str
         keep = np.linspace(0, len(frames[spec.target_key]) - 1, max_frames).astype(int)
         frames = {k: v[keep] for k, v in frames.items()}
     real = frames[spec.target_key]
-    imagined = model.imagine_dataset(frames, 1, seed, batch_size=64)[:, 0]
+    imagination: ImaginedSamples = model.imagine_dataset(frames, samples, seed, num_steps,
+                                                         batch_size=64, summary=True)
+    imagined = imagination.samples[:, 0]
     train_ids = meta.get("data", {}).get("train_episodes") or list(range(len(store)))
     train = load_frames(store, [spec.target_key], train_ids[:200])
     train_target = train[spec.target_key]
@@ -187,29 +356,50 @@ def evaluate_imagination(model_dir: str, data: str, split: str = "val", out: str
     report = metrics.fidelity_report(spec.modality, real, imagined, background=background,
                                      train_mean=train_mean, nn_prediction=nn_prediction,
                                      nn_info=nn_info)
+    used_steps = model.config.num_inference_steps if num_steps is None else num_steps
     report.update({"model": report["model"], "split": split, "episodes": episodes,
                    "data": str(Path(data).resolve()), "model_dir": str(Path(model_dir).resolve()),
-                   "model_step": meta.get("step"), "num_inference_steps":
-                   model.config.num_inference_steps})
+                   "model_step": meta.get("step"), "num_inference_steps": used_steps,
+                   "samples_per_frame": samples})
+    if samples >= 2:
+        report["uncertainty"] = metrics.uncertainty_report(
+            spec.modality, real, imagination.mean, imagination.spread,
+            imagination.contact_probability, samples=samples)
+    if steps:
+        report["few_step"] = few_step_table(model, frames, real, steps, background=background,
+                                             seed=seed)
     out_dir = Path(out or model_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     write_json(report, out_dir / "metrics.json")
     table = metrics.format_markdown_table(report)
+    extra = ""
+    if "uncertainty" in report:
+        extra += "\n" + metrics.format_uncertainty_markdown(report["uncertainty"])
+    if "few_step" in report:
+        extra += "\n" + metrics.format_few_step_markdown(report["few_step"])
     (out_dir / "metrics.md").write_text(
         f"# Imagination fidelity: {spec.modality}, {spec.task}, {split} split "
-        f"({len(real)} frames, {len(episodes)} episodes)\n\n{table}\n"
+        f"({len(real)} frames, {len(episodes)} episodes, {used_steps} DDIM steps)\n\n"
+        f"{table}{extra}"
     )
+    files = ["metrics.json", "metrics.md", "samples.png", "denoising.png"]
     picks, captions = pick_contact_phases(frames, real, spec.modality, background)
     cv2.imwrite(str(out_dir / "samples.png"),
                 cv2.cvtColor(samples_figure(real, imagined, spec.modality, picks, captions),
                              cv2.COLOR_RGB2BGR))
     strongest = picks[-1]
     obs = {k: frames[k][strongest : strongest + 1] for k in model.required_keys}
-    sequence = denoising_figure(model, obs, real[strongest], seed)
+    sequence = denoising_figure(model, obs, real[strongest], seed, num_steps)
     cv2.imwrite(str(out_dir / "denoising.png"), cv2.cvtColor(sequence, cv2.COLOR_RGB2BGR))
-    report["table"] = table
-    report["files"] = [str(out_dir / n) for n in ("metrics.json", "metrics.md", "samples.png",
-                                                  "denoising.png")]
+    if "uncertainty" in report:
+        error = np.abs(imagination.mean - real.astype(np.float32)).reshape(len(real), -1)
+        reliability_figure(report["uncertainty"], imagination.frame_spread, error.mean(axis=1),
+                           out_dir / "reliability.png",
+                           f"{spec.task} {spec.modality}, {split} split: {samples} samples "
+                           f"per frame, {used_steps} DDIM steps")
+        files.append("reliability.png")
+    report["table"] = table + extra
+    report["files"] = [str(out_dir / n) for n in files]
     return report
 
 

@@ -933,6 +933,43 @@ def fidelity_detail_table(study: Study, mod: str) -> Table:
                  "(held-out episodes).", columns, rows, notes=notes, row_kinds=kinds)
 
 
+def uncertainty_table(study: Study) -> Table | None:
+    """The ``uncertainty`` fields of the metrics.json files that have them (K >= 2
+    samples per frame), one row per task and modality; None when none has."""
+    rows = []
+    for t in study.tasks:
+        for mod in MODALITIES:
+            unc = (study.fidelity.get((t, mod)) or {}).get("uncertainty")
+            if not isinstance(unc, dict):
+                continue
+            contact = unc.get("contact") or {}
+            se = unc.get("spread_error") or {}
+            if contact.get("computed"):
+                ece = TCell(_num(contact.get("ece")), sub=f"({contact.get('n_bins', '?')} bins)")
+                brier = TCell(_num(contact.get("brier")))
+            else:
+                ece, brier = _missing("n/a"), _missing("n/a")
+            contact_rho = (TCell(_num(se.get("spearman_contact_frames")))
+                           if "spearman_contact_frames" in se else _missing("n/a"))
+            rows.append([TCell(f"{t} / {MODALITY_LABELS[mod]}", kind="label"),
+                         TCell(str(unc.get("samples", "?"))), ece, brier,
+                         TCell(_num(se.get("spearman"))), contact_rho])
+    if not rows:
+        return None
+    from tacimag.imagination.metrics import CONTACT_ECE_TARGET, SPREAD_ERROR_RHO_TARGET
+
+    notes = ["K imagined samples per held-out frame (tacimag eval-imagination --samples K). "
+             "Contact probability: the fraction of the K samples whose total normal force "
+             "exceeds the contact threshold (0.05 N), against the real contact state; ECE over "
+             "equal-width bins. Spread: the per-frame standard deviation over the samples; "
+             "error: the per-frame MAE of the sample mean; Spearman rank correlation of the two.",
+             f"Targets (issue 13): contact ECE <= {CONTACT_ECE_TARGET:g}, spread-error "
+             f"Spearman >= {SPREAD_ERROR_RHO_TARGET:g}."]
+    return Table("Imagination uncertainty (held-out episodes).",
+                 ["Task / modality", "samples K", "contact ECE ↓", "contact Brier ↓",
+                  "spread-error Spearman ↑", "Spearman, contact frames ↑"], rows, notes=notes)
+
+
 # --------------------------------------------------------------------------- #
 # 4. Real vs imagined strips
 # --------------------------------------------------------------------------- #
@@ -1326,6 +1363,9 @@ def _build_sections(study: Study, *, videos_per_config: int) -> tuple[list[Secti
         for mod in MODALITIES:
             if mod in expected:
                 s2.blocks.append(fidelity_detail_table(study, mod))
+        calibration = uncertainty_table(study)
+        if calibration is not None:
+            s2.blocks.append(calibration)
     else:
         s2.blocks.append(("text", "No tasks: no imagination models."))
     sections.append(s2)
@@ -1378,7 +1418,10 @@ def _build_sections(study: Study, *, videos_per_config: int) -> tuple[list[Secti
                                     "held-out episodes (tacimag eval-imagination)"),
                     ("denoising.png", "one sample's denoising sequence from noise (k = 100) to "
                                       "the result (k = 0), next to the real signal (the paper's "
-                                      "Fig. 3B)")):
+                                      "Fig. 3B)"),
+                    ("reliability.png", "reliability diagram of the imagined contact "
+                                        "probability and the per-frame spread against the "
+                                        "error (tacimag eval-imagination --samples K)")):
                 if (folder / name).is_file():
                     s4.blocks.append(FigureBlock(folder / name, f"{t}, {MODALITY_LABELS[mod]}: "
                                                             f"{caption}; {_rel(study, folder)}/"

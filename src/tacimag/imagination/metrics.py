@@ -17,7 +17,10 @@ training frame whose conditioning is nearest). :func:`fidelity_report` scores a
 model and the baselines into one JSON-ready dict, over all frames and again over
 the contact frames only (:func:`contact_frames`: frames whose REAL signal shows
 contact), with a per-metric verdict (:func:`beats_baselines`), and
-:func:`format_markdown_table` prints it. Everything is NumPy / OpenCV except
+:func:`format_markdown_table` prints it. :func:`uncertainty_report` scores the
+spread of K samples per frame: how well calibrated the contact probability is
+(:func:`expected_calibration_error`) and whether the spread ranks the frames by
+their actual error (:func:`rank_correlation`). Everything is NumPy / OpenCV except
 LPIPS, which imports torch lazily and never downloads anything.
 
 Images: uint8 arrays are divided by 255; floating-point arrays are taken to be in
@@ -62,6 +65,16 @@ __all__ = [
     "beats_baselines",
     "fidelity_report",
     "format_markdown_table",
+    "DEFAULT_CALIBRATION_BINS",
+    "CONTACT_ECE_TARGET",
+    "SPREAD_ERROR_RHO_TARGET",
+    "contact_probability",
+    "expected_calibration_error",
+    "rank_correlation",
+    "uncertainty_report",
+    "format_uncertainty_markdown",
+    "FEW_STEP_METRICS",
+    "format_few_step_markdown",
 ]
 
 # --- defaults (quoted in the docs; change them here only) -------------------------
@@ -73,6 +86,12 @@ DEFAULT_MASK_DILATE_PX = 3  # radius (px) of the elliptical dilation of the cont
 PSNR_CAP_DB = 100.0  # PSNR of identical images (and the cap for all images)
 DEFAULT_NN_IMAGE_SIZE = 16  # nearest-neighbour baseline: camera image as size x size grey
 DEFAULT_NN_MAX_TRAIN = 3000  # nearest-neighbour baseline: at most this many training frames
+DEFAULT_CALIBRATION_BINS = 10  # equal-width probability bins of the reliability diagram / ECE
+CONTACT_ECE_TARGET = 0.05  # issue 13: contact ECE at most this on held-out episodes
+SPREAD_ERROR_RHO_TARGET = 0.5  # issue 13: spread-error Spearman correlation at least this
+# columns of the few-step table (fidelity per number of DDIM steps), the headline metric first
+FEW_STEP_METRICS = {"tacff": ("force_cosine", "mae_n", "total_normal_mae_n", "contact_accuracy"),
+                    "tacrgb": ("ssim", "contact_ssim", "psnr_db")}
 
 SSIM_SIGMA = 1.5
 SSIM_WIN = 11  # 2 * int(3.5 * sigma + 0.5) + 1, the window scikit-image uses for sigma 1.5
@@ -1165,4 +1184,234 @@ def format_markdown_table(report: dict) -> str:
     lines += ["| " + " | ".join(row) + " |" for row in body]
     for note in notes:
         lines += ["", note]
+    return "\n".join(lines) + "\n"
+
+
+# =================================================================================
+# Uncertainty: K samples per frame
+# =================================================================================
+def _total_normal(fields: np.ndarray, lead: int) -> np.ndarray:
+    """Total normal force (N): the normal channel summed over the cells of each field.
+
+    ``fields``: (*lead dims, 10, 14, 3) newtons -> (*lead dims,) float64.
+    """
+    f = np.asarray(fields, dtype=np.float64)
+    return f[..., 0].reshape(*f.shape[:lead], -1).sum(axis=-1)
+
+
+def contact_probability(samples, threshold: float = DEFAULT_CONTACT_NORMAL_N) -> np.ndarray:
+    """(B, K, 10, 14, 3) newtons -> (B,) float64: the fraction of each frame's K
+    samples whose total normal force is strictly above ``threshold`` newtons (the
+    contact rule of :func:`contact_frames`)."""
+    s = np.asarray(samples)
+    if s.ndim != 5 or s.shape[-1] != 3:
+        raise ValueError(f"samples must be (B, K, rows, cols, 3) force fields, got {s.shape}")
+    return (_total_normal(s, 2) > float(threshold)).mean(axis=1)
+
+
+def expected_calibration_error(probability, outcome,
+                               n_bins: int = DEFAULT_CALIBRATION_BINS) -> dict:
+    """Expected calibration error of predicted probabilities against 0/1 outcomes.
+
+    The probabilities go into ``n_bins`` equal-width bins of [0, 1] (bin b holds
+    ``b/M <= p < (b+1)/M``, the last bin also p = 1);
+    ``ECE = sum_b (n_b / N) * |observed_b - mean_probability_b|`` with ``observed_b``
+    the fraction of the bin's frames whose outcome is 1. A perfectly calibrated
+    predictor scores 0, the worst possible 1.
+
+    Args:
+        probability: (N,) values in [0, 1] (e.g. :func:`contact_probability`).
+        outcome: (N,) bool or 0/1 (e.g. :func:`contact_frames` of the real signal).
+    Returns:
+        ``{"ece", "n_bins", "n_frames", "brier", "bins": [{"lower", "upper",
+        "count", "mean_probability", "observed_frequency"}]}`` (empty bins: count 0
+        and None values); ``brier`` is the mean squared difference
+        ``(p - outcome)^2``.
+    """
+    p = np.asarray(probability, dtype=np.float64).reshape(-1)
+    y = np.asarray(outcome).reshape(-1)
+    if len(p) != len(y):
+        raise ValueError(f"{len(p)} probabilities but {len(y)} outcomes")
+    if not len(p):
+        raise ValueError("no frames to score")
+    if n_bins < 1 or int(n_bins) != n_bins:
+        raise ValueError(f"n_bins must be an integer >= 1, got {n_bins!r}")
+    if not np.all(np.isfinite(p)) or p.min() < 0 or p.max() > 1:
+        raise ValueError("probabilities must lie in [0, 1]")
+    if not np.isin(y, (0, 1)).all():
+        raise ValueError("outcomes must be 0/1 or bool")
+    y = y.astype(np.float64)
+    n_bins = int(n_bins)
+    which = np.minimum((p * n_bins).astype(np.int64), n_bins - 1)
+    bins, ece = [], 0.0
+    for b in range(n_bins):
+        inside = which == b
+        count = int(inside.sum())
+        row = {"lower": b / n_bins, "upper": (b + 1) / n_bins, "count": count,
+               "mean_probability": None, "observed_frequency": None}
+        if count:
+            conf, freq = float(p[inside].mean()), float(y[inside].mean())
+            row.update(mean_probability=conf, observed_frequency=freq)
+            ece += count / len(p) * abs(freq - conf)
+        bins.append(row)
+    return {"ece": ece, "n_bins": n_bins, "n_frames": len(p),
+            "brier": float(((p - y) ** 2).mean()), "bins": bins}
+
+
+def _average_ranks(x: np.ndarray) -> np.ndarray:
+    """1-based ranks; tied values share the mean of the ranks they span."""
+    _, inverse, counts = np.unique(x, return_inverse=True, return_counts=True)
+    ends = np.cumsum(counts)
+    return ((ends - counts + 1 + ends) / 2.0)[inverse.reshape(-1)]
+
+
+def rank_correlation(x, y) -> float:
+    """Spearman's rank correlation of two (N,) arrays: the Pearson correlation of
+    their average ranks (ties share a rank). NaN when N < 2 or either is constant."""
+    a = np.asarray(x, dtype=np.float64).reshape(-1)
+    b = np.asarray(y, dtype=np.float64).reshape(-1)
+    if len(a) != len(b):
+        raise ValueError(f"{len(a)} values against {len(b)}")
+    if len(a) < 2:
+        return float("nan")
+    ra, rb = _average_ranks(a), _average_ranks(b)
+    ra, rb = ra - ra.mean(), rb - rb.mean()
+    denominator = math.sqrt(float((ra ** 2).sum() * (rb ** 2).sum()))
+    return float((ra * rb).sum() / denominator) if denominator > 0 else float("nan")
+
+
+def uncertainty_report(modality: str, real, mean, spread, probability=None, *, samples: int,
+                       contact_threshold_n: float = DEFAULT_CONTACT_NORMAL_N,
+                       n_bins: int = DEFAULT_CALIBRATION_BINS) -> dict:
+    """How well K imagined samples per frame know their own error.
+
+    Args:
+        modality: ``"tacff"`` or ``"tacrgb"``.
+        real: (N, *tactile_shape), the real signal (TacRGB uint8 0..255).
+        mean, spread: (N, *tactile_shape) float, the per-cell mean and standard
+            deviation over the K samples, in the units of ``real``.
+        probability: (N,) TacFF contact probability (:func:`contact_probability`);
+            ignored for TacRGB.
+        samples: K.
+    Definitions, per frame: *spread* = the per-cell standard deviation averaged
+    over cells and channels; *error* = the mean absolute error of the sample mean
+    against the real frame over cells and channels (N for TacFF, 0..255 for
+    TacRGB). ``spread_error["spearman"]`` is :func:`rank_correlation` of the two
+    over all frames (and over the real contact frames). TacFF ``contact`` is the
+    :func:`expected_calibration_error` of the contact probability against the
+    real contact state (:func:`contact_frames`).
+
+    Returns:
+        JSON-ready ``{"samples", "contact": {...} or {"computed": False, "reason"},
+        "spread_error": {...}, "targets": {...}}``.
+    """
+    mod = _modality(modality)
+    r = np.asarray(real, dtype=np.float64)
+    m = np.asarray(mean, dtype=np.float64)
+    sd = np.asarray(spread, dtype=np.float64)
+    if not (r.shape == m.shape == sd.shape):
+        raise ValueError(f"real {r.shape}, mean {m.shape} and spread {sd.shape} differ in shape")
+    n = len(r)
+    frame_spread = sd.reshape(n, -1).mean(axis=1)
+    frame_error = np.abs(m - r).reshape(n, -1).mean(axis=1)
+    unit = "N" if mod == "tacff" else "0..255"
+    out: dict = {"samples": int(samples), "n_frames": n}
+    if mod == "tacff":
+        if probability is None:
+            raise ValueError("TacFF uncertainty needs the contact probability of every frame")
+        in_contact = contact_frames(mod, r, contact_threshold_n=contact_threshold_n)
+        calibration = expected_calibration_error(probability, in_contact, n_bins)
+        out["contact"] = {"computed": True, **calibration,
+                          "threshold_n": float(contact_threshold_n),
+                          "n_contact_frames": int(in_contact.sum()),
+                          "mean_probability": float(np.mean(probability)),
+                          "rule": (f"probability = fraction of the {samples} samples whose total "
+                                   f"normal force > {float(contact_threshold_n):g} N; outcome = "
+                                   "the real frame's contact state, same rule"),
+                          "binning": f"{calibration['n_bins']} equal-width bins on [0, 1]"}
+    else:
+        in_contact = None
+        out["contact"] = {"computed": False, "reason": "contact probability is defined for "
+                          "TacFF only (total normal force); TacRGB has no force to threshold"}
+    spread_error = {"spearman": rank_correlation(frame_spread, frame_error),
+                    "mean_spread": float(frame_spread.mean()),
+                    "mean_error": float(frame_error.mean()), "unit": unit,
+                    "spread": f"per-frame std over the {samples} samples, mean over cells and "
+                              "channels",
+                    "error": "per-frame MAE of the sample mean vs the real frame"}
+    if in_contact is not None:
+        spread_error["spearman_contact_frames"] = rank_correlation(frame_spread[in_contact],
+                                                                   frame_error[in_contact])
+        spread_error["n_contact_frames"] = int(in_contact.sum())
+    out["spread_error"] = spread_error
+    out["targets"] = {"contact_ece_at_most": CONTACT_ECE_TARGET,
+                      "spearman_at_least": SPREAD_ERROR_RHO_TARGET}
+    return _json_value(out)
+
+
+def _verdict(value, target: float, at_most: bool) -> str:
+    if value is None:
+        return "n/a"
+    return "met" if (value <= target if at_most else value >= target) else "not met"
+
+
+def format_uncertainty_markdown(unc: dict) -> str:
+    """A short markdown section of an :func:`uncertainty_report`."""
+    k = unc["samples"]
+    t = unc["targets"]
+    se = unc["spread_error"]
+    lines = [f"## Uncertainty ({k} samples per frame)", "",
+             "| measure | value | target |", "|---|---|---|"]
+    c = unc["contact"]
+    if c.get("computed"):
+        lines.append(f"| contact ECE ({c['n_bins']} equal-width bins) | {_fmt(c['ece'], 3)} | "
+                     f"<= {t['contact_ece_at_most']:g}: "
+                     f"{_verdict(c['ece'], t['contact_ece_at_most'], True)} |")
+        lines.append(f"| contact Brier score | {_fmt(c['brier'], 3)} | |")
+    lines.append(f"| spread-error Spearman, all frames | {_fmt(se['spearman'], 3)} | "
+                 f">= {t['spearman_at_least']:g}: "
+                 f"{_verdict(se['spearman'], t['spearman_at_least'], False)} |")
+    if "spearman_contact_frames" in se:
+        lines.append(f"| spread-error Spearman, {se['n_contact_frames']} contact frames | "
+                     f"{_fmt(se['spearman_contact_frames'], 3)} | |")
+    lines.append("")
+    if c.get("computed"):
+        lines.append(f"Contact probability: {c['rule']}; {c['n_contact_frames']} of "
+                     f"{c['n_frames']} frames are in contact. Reliability per bin "
+                     "(range: frames, mean probability, observed contact frequency): "
+                     + "; ".join(f"[{b['lower']:.1f}, {b['upper']:.1f}"
+                                 f"{']' if b['upper'] >= 1 else ')'}: {b['count']}, "
+                                 f"{_fmt(b['mean_probability'], 2)}, "
+                                 f"{_fmt(b['observed_frequency'], 2)}"
+                                 for b in c["bins"] if b["count"]) + ".")
+    else:
+        lines.append(f"Contact calibration not computed: {c['reason']}.")
+    lines += ["", f"Spread: {se['spread']} ({se['unit']}, mean {_fmt(se['mean_spread'], 4)}); "
+                  f"error: {se['error']} ({se['unit']}, mean {_fmt(se['mean_error'], 4)})."]
+    return "\n".join(lines) + "\n"
+
+
+def format_few_step_markdown(table: dict) -> str:
+    """A short markdown section of the few-step table of ``tacimag eval-imagination``
+    (:func:`tacimag.evaluation.fidelity.few_step_table`)."""
+    names = FEW_STEP_METRICS[table["modality"]]
+    headline = table["headline_metric"]
+    head = ["DDIM steps", *names, f"{headline} - {table['reference_steps']} steps",
+            "latency b1 (ms)", f"latency / {table['reference_steps']} steps"]
+    lines = [f"## Few-step imagination ({table['n_frames']} frames)", "",
+             "| " + " | ".join(head) + " |", "|" + "|".join(["---"] * len(head)) + "|"]
+    for r in table["rows"]:
+        delta = r[f"{headline}_minus_reference"]
+        lines.append("| " + " | ".join(
+            [str(r["num_steps"]), *[_fmt(r[k], 4) for k in names],
+             "n/a" if delta is None else f"{delta:+.4f}",
+             _fmt(r["latency_ms_b1_1thread"], 1),
+             _fmt(r["latency_ratio_to_reference"], 2)]) + " |")
+    lat = table["latency"]
+    lines += ["", f"One draw per frame from the same initial noise (seed {table['seed']}); "
+                  f"latency: median of {lat['repeats']} batch-1 `imagine` calls per step "
+                  f"count, {lat['torch_threads']} torch thread, the step counts interleaved; "
+                  "the ratio is the median of the per-round ratios. Of each call, "
+                  f"{_fmt(lat.get('conditioning_ms'), 1)} ms is the camera and proprio "
+                  "encoding, which no number of steps removes."]
     return "\n".join(lines) + "\n"

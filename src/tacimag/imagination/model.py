@@ -32,8 +32,10 @@ from diffusers import DDIMScheduler, DDPMScheduler
 from torch import nn
 
 from tacimag.imagination.config import DATASET_KEY, ImaginationConfig
+from tacimag.imagination.metrics import DEFAULT_CONTACT_NORMAL_N, contact_probability
 from tacimag.models.encoders import crop_images, make_image_encoder, uint8_to_unit
 from tacimag.models.unet2d import ConditionalUNet2D
+from tacimag.models.validation import check_int
 
 
 @dataclass(frozen=True)
@@ -87,6 +89,36 @@ def fit_spec(task: str, modality: str, camera_key: str, state_keys: tuple[str, .
         tactile_shape=tuple(int(v) for v in target.shape[1:]),
         tactile_scale=tuple(float(v) for v in scale),
     )
+
+
+@dataclass(frozen=True)
+class ImaginedSamples:
+    """K imagined samples of each of B frames, and their summary (``imagine(samples=K)``).
+
+    Attributes:
+        samples: (B, K, *tactile_shape) in the dataset's dtype and units (TacFF
+            float32 newtons, TacRGB uint8); the K samples of a frame differ by
+            their initial noise only.
+        mean: (B, *tactile_shape) float32, the per-cell (per-pixel) mean over the K
+            samples, in dataset units (TacRGB: 0..255, before rounding).
+        spread: (B, *tactile_shape) float32, the per-cell standard deviation over
+            the K samples (population, ddof 0), same units.
+        contact_probability: (B,) float32 for TacFF: the fraction of the K samples
+            whose total normal force (normal channel summed over the cells) is
+            above ``contact_threshold_n``; None for TacRGB.
+        contact_threshold_n: that threshold, newtons.
+    """
+
+    samples: np.ndarray
+    mean: np.ndarray
+    spread: np.ndarray
+    contact_probability: np.ndarray | None
+    contact_threshold_n: float
+
+    @property
+    def frame_spread(self) -> np.ndarray:
+        """(B,) float32: the spread averaged over a frame's cells and channels."""
+        return self.spread.reshape(len(self.spread), -1).mean(axis=1)
 
 
 def make_schedulers(config: ImaginationConfig) -> tuple[DDPMScheduler, DDIMScheduler]:
@@ -196,10 +228,13 @@ class TactileImagination(nn.Module):
                generator: torch.Generator | None = None, return_sequence: bool = False):
         """DDIM from noise to a normalised target (B, C, h, w).
 
-        With ``return_sequence`` also returns [(k, x_0 estimate at step k)], starting
-        with the initial noise at k = num_train_timesteps.
+        ``num_steps``: DDIM steps, 1..num_train_timesteps (None: the config's
+        ``num_inference_steps``). With ``return_sequence`` also returns
+        [(k, x_0 estimate at step k)], starting with the initial noise at
+        k = num_train_timesteps.
         """
-        steps = num_steps or self.config.num_inference_steps
+        steps = self.config.num_inference_steps if num_steps is None else num_steps
+        check_num_steps(steps, self.config.num_train_timesteps)
         self.sampler.set_timesteps(steps)
         x = torch.randn((len(cond), *self.target_chw), generator=generator).to(cond.device)
         sequence = [(self.config.num_train_timesteps, x.clone())]
@@ -213,7 +248,9 @@ class TactileImagination(nn.Module):
 
     @torch.no_grad()
     def imagine(self, obs_batch: dict, num_steps: int | None = None,
-                generator: torch.Generator | None = None) -> np.ndarray:
+                generator: torch.Generator | None = None, samples: int | None = None,
+                contact_threshold_n: float = DEFAULT_CONTACT_NORMAL_N
+                ) -> np.ndarray | ImaginedSamples:
         """Imagined tactile observations with the dataset's shape, dtype and units.
 
         Args:
@@ -222,48 +259,96 @@ class TactileImagination(nn.Module):
             num_steps: DDIM steps (default ``config.num_inference_steps``, 10).
             generator: a ``torch.Generator`` for the initial noise (DDIM with
                 eta = 0 is otherwise deterministic).
+            samples: None for one sample per frame; K >= 1 to draw K samples of
+                every frame in one batch of B x K (the camera and proprio are
+                encoded once per frame) and summarise them.
+            contact_threshold_n: with ``samples``, the total normal force (N) above
+                which a TacFF sample is in contact (the fidelity metrics' rule).
         Returns:
-            TacFF (B, 10, 14, 3) float32 newtons, or TacRGB (B, H, W, 3) uint8.
+            Without ``samples``: TacFF (B, 10, 14, 3) float32 newtons, or TacRGB
+            (B, H, W, 3) uint8. With ``samples=K``: :class:`ImaginedSamples`
+            (samples (B, K, ...), mean, spread, contact probability). The noise is
+            drawn frame-major (frame 0's K samples, then frame 1's...), so
+            ``samples=1`` gives the same fields as ``samples=None``.
         """
-        obs = {k: torch.as_tensor(np.asarray(obs_batch[k])) for k in self.required_keys}
+        k = 1 if samples is None else samples
+        check_int("samples", k, 1)
+        obs = {key: torch.as_tensor(np.asarray(obs_batch[key])) for key in self.required_keys}
         was_training = self.training
         self.eval()
         try:
-            x = self.sample(self.condition(obs), num_steps, generator)
-            out = self.unnormalize_target(x).cpu().numpy()
+            cond = self.condition(obs)
+            if k > 1:
+                cond = cond.repeat_interleave(k, dim=0)
+            x = self.sample(cond, num_steps, generator)
+            out = self.unnormalize_target(x).cpu().numpy().astype(np.float32)
         finally:
             self.train(was_training)
+        if samples is None:
+            return self._dataset_dtype(out)
+        out = out.reshape(-1, k, *out.shape[1:])
+        probability = None
+        if self.spec.modality == "tacff":
+            probability = contact_probability(out, contact_threshold_n).astype(np.float32)
+        return ImaginedSamples(samples=self._dataset_dtype(out), mean=out.mean(axis=1),
+                               spread=out.std(axis=1), contact_probability=probability,
+                               contact_threshold_n=float(contact_threshold_n))
+
+    def _dataset_dtype(self, x: np.ndarray) -> np.ndarray:
+        """Float tactile in dataset units -> the dataset's dtype (TacRGB: rounded uint8)."""
         if self.spec.modality == "tacrgb":
-            return np.round(out).astype(np.uint8)
-        return out.astype(np.float32)
+            return np.round(x).astype(np.uint8)
+        return x.astype(np.float32)
 
     @torch.no_grad()
     def imagine_dataset(self, frames: dict[str, np.ndarray], samples: int = 1, seed: int = 0,
                         num_steps: int | None = None, batch_size: int = 256,
-                        progress=None) -> np.ndarray:
+                        progress=None, summary: bool = False,
+                        contact_threshold_n: float = DEFAULT_CONTACT_NORMAL_N
+                        ) -> np.ndarray | ImaginedSamples:
         """Imagine every frame of a dataset ``samples`` times, in large batches.
 
-        frames: the required keys as (N, ...) arrays. Returns
-        (N, samples, *tactile_shape) in dataset units; the samples of a frame
-        differ by their initial noise. ``batch_size`` frames (x ``samples``)
-        go through the model at a time; ``progress(n)`` is called per batch.
+        frames: the required keys as (N, ...) arrays. Returns (N, samples,
+        *tactile_shape) in dataset units; the samples of a frame differ by their
+        initial noise. ``batch_size`` frames (x ``samples``) go through
+        :meth:`imagine` at a time; ``progress(n)`` is called per batch. With
+        ``summary`` returns the :class:`ImaginedSamples` of all N frames instead
+        (contact probability with ``contact_threshold_n``).
         """
+        check_int("samples", samples, 1)
+        check_int("batch_size", batch_size, 1)
         keys = self.required_keys
         n = len(frames[keys[0]])
+        if n == 0:
+            raise ValueError("no frames to imagine")
         generator = torch.Generator().manual_seed(seed)
-        out = None
+        out: dict[str, np.ndarray] = {}  # preallocated on the first batch: datasets are large
         for start in range(0, n, batch_size):
             rows = slice(start, min(n, start + batch_size))
-            chunk = {k: np.repeat(frames[k][rows], samples, axis=0) for k in keys}
-            imagined = self.imagine(chunk, num_steps, generator)
-            imagined = imagined.reshape(-1, samples, *imagined.shape[1:])
-            if out is None:
-                out = np.empty((n, samples, *imagined.shape[2:]), imagined.dtype)
-            out[rows] = imagined
+            part = self.imagine({k: frames[k][rows] for k in keys}, num_steps, generator,
+                                samples=samples, contact_threshold_n=contact_threshold_n)
+            fields = {"samples": part.samples}
+            if summary:
+                fields.update(mean=part.mean, spread=part.spread)
+                if part.contact_probability is not None:
+                    fields["contact_probability"] = part.contact_probability
+            for name, value in fields.items():
+                if name not in out:
+                    out[name] = np.empty((n, *value.shape[1:]), value.dtype)
+                out[name][rows] = value
             if progress is not None:
                 progress(rows.stop - rows.start)
-        return out
+        if not summary:
+            return out["samples"]
+        return ImaginedSamples(samples=out["samples"], mean=out["mean"], spread=out["spread"],
+                               contact_probability=out.get("contact_probability"),
+                               contact_threshold_n=float(contact_threshold_n))
 
     @property
     def required_keys(self) -> tuple[str, ...]:
         return (self.spec.camera_key, *self.spec.state_keys)
+
+
+def check_num_steps(num_steps, num_train_timesteps: int) -> None:
+    """DDIM steps must be an integer in 1..num_train_timesteps (ValueError, one line)."""
+    check_int("num_steps (DDIM denoising steps)", num_steps, 1, num_train_timesteps)
