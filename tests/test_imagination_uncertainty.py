@@ -19,6 +19,15 @@ CAM = 32
 TINY = dict(block_channels=(8, 16), tacrgb_size=(16, 20), tacrgb_unshuffle=2)
 
 
+@pytest.fixture(autouse=True)
+def one_torch_thread():
+    """Tiny models gain nothing from a second thread, and lose much on a busy machine."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
 def tiny_model(modality: str) -> TactileImagination:
     """An untrained model with small shapes: sampling only needs its structure."""
     tactile = (10, 14, 3) if modality == "tacff" else (30, 40, 3)
@@ -183,7 +192,12 @@ def trained(tmp_path_factory):
     data = tiny_store(root / "syn.zarr")
     config = ImaginationConfig.quick("tacff", **TINY, steps=4, batch_size=4, val_every=4,
                                      checkpoint_every=4, warmup_steps=1, val_fraction=0.4)
-    return str(train_imagination(data, str(root / "m"), config, progress=False)), data
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        return str(train_imagination(data, str(root / "m"), config, progress=False)), data
+    finally:
+        torch.set_num_threads(threads)
 
 
 def test_metrics_json_has_the_uncertainty_and_few_step_fields(trained, tmp_path, capsys):

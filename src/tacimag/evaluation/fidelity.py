@@ -192,8 +192,8 @@ def reliability_figure(unc: dict, frame_spread: np.ndarray, frame_error: np.ndar
             ax.annotate(str(b["count"]), (b["lower"] + width / 2, b["observed_frequency"]),
                         textcoords="offset points", xytext=(0, 4), ha="center", fontsize=7)
         ax.plot([0, 1], [0, 1], "--", color="#555", linewidth=0.8, label="perfect calibration")
-        ax.set_xlim(0, 1)
-        ax.set_ylim(0, 1.08)
+        ax.set_xlim(-0.03, 1.03)  # probabilities 0 and 1 are common: keep their markers
+        ax.set_ylim(-0.03, 1.08)
         ax.set_xlabel("imagined contact probability", fontsize=8)
         ax.set_ylabel("fraction of frames in real contact", fontsize=8)
         ax.set_title(f"contact: ECE {contact['ece']:.3f} ({contact['n_bins']} bins, "

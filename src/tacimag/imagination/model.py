@@ -18,7 +18,9 @@ robust maximum of the training data (so values lie in [-1, 1]); TacRGB as its
 deviation from the sensor's background frame, in [-1, 1] units of a robust
 maximum deviation, at ``tacrgb_size`` (internal) resolution. Schedulers are
 diffusers' ``DDPMScheduler`` (100 steps, squaredcos_cap_v2) for training and
-``DDIMScheduler`` for sampling.
+``DDIMScheduler`` for sampling. ``imagine(obs, samples=K)`` draws K samples per
+frame in one batch and returns their mean, spread and (TacFF) contact
+probability (:class:`ImaginedSamples`).
 """
 
 from __future__ import annotations
