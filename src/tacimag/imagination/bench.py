@@ -13,6 +13,7 @@ import torch
 
 from tacimag.imagination.config import ImaginationConfig
 from tacimag.imagination.model import ImaginationSpec, TactileImagination
+from tacimag.models.training import make_optimizer
 from tacimag.timing import median_seconds
 
 SHAPES = {"quick": {"camera": 96, "tactile": (120, 160)},
@@ -53,7 +54,7 @@ def bench_one(modality: str, preset: str, train_repeats: int = 5, latency_repeat
     """Training step (fp32 and bf16 autocast) and ``imagine`` latency at batch 1 and 64."""
     model, spec = _synthetic(modality, preset)
     config = model.config
-    optimizer = torch.optim.AdamW(model.parameters(), lr=1e-4)
+    optimizer = make_optimizer(list(model.parameters()), 1e-4)
     batch = _batch(spec, config.batch_size)
 
     def train_step(bf16: bool):

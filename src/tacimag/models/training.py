@@ -84,6 +84,14 @@ def check_run_folder(out_dir: Path, identity: dict) -> None:
             )
 
 
+def make_optimizer(parameters: list[nn.Parameter], lr: float,
+                   weight_decay: float = 0.0) -> torch.optim.AdamW:
+    """AdamW with the fused kernel: one pass over all ~170 parameter tensors instead
+    of a loop of small ops (measured on 2 cores: 4 ms instead of 18 ms a step for
+    the quick policy; BENCHMARKS.md)."""
+    return torch.optim.AdamW(parameters, lr=lr, weight_decay=weight_decay, fused=True)
+
+
 def run_training(model: nn.Module, out_dir: str | Path, identity: dict, settings: TrainSettings,
                  sample_batch: Callable[[np.random.Generator], dict],
                  export: Callable[[nn.Module, int, Path], None],
@@ -105,7 +113,7 @@ def run_training(model: nn.Module, out_dir: str | Path, identity: dict, settings
     accelerator = Accelerator(mixed_precision=settings.mixed_precision,
                               cpu=not torch.cuda.is_available())
     parameters = [p for p in model.parameters() if p.requires_grad]
-    optimizer = torch.optim.AdamW(parameters, lr=settings.lr, weight_decay=settings.weight_decay)
+    optimizer = make_optimizer(parameters, settings.lr, settings.weight_decay)
     lr_schedule = get_cosine_schedule_with_warmup(optimizer, settings.warmup_steps, settings.steps)
     ema = EMA(model, power=settings.ema_power)
 

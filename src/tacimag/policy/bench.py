@@ -21,6 +21,7 @@ import torch
 from diffusers import DDPMScheduler
 
 from tacimag.imagination.bench import _synthetic as synthetic_imagination
+from tacimag.models.training import make_optimizer
 from tacimag.policy.config import TACTILE_CONFIGS, PolicyConfig
 from tacimag.policy.model import DiffusionPolicy, PolicySpec, resize_camera
 from tacimag.policy.tactile import (
@@ -108,7 +109,7 @@ def bench_one(tactile: str, preset: str = "quick", train_repeats: int = 3,
         camera = batch["rgb_wrist"]
         batch = {**batch, "rgb_wrist": resize_camera(camera.flatten(0, 1), size).reshape(
             *camera.shape[:2], *size, 3)}
-    optimizer = torch.optim.AdamW([p for p in policy.parameters() if p.requires_grad], lr=1e-4)
+    optimizer = make_optimizer([p for p in policy.parameters() if p.requires_grad], 1e-4)
 
     def train_step():
         trained.train()

@@ -27,7 +27,6 @@ from tacimag.sim.tasks.base import (
     Expert,
     Task,
     box_geom,
-    hole_walls,
     make_action,
     move_towards,
     start_holding,
@@ -38,9 +37,38 @@ PEG_HALF = 0.006
 PEG_HALF_LENGTH = 0.025
 HOLE_HALF = 0.0064
 HOLE_DEPTH = 0.020
-WALL = 0.018
+BLOCK_HALF = 0.040  # the block is 80 x 80 mm whatever the hole's place in it
+HOLE_OFFSET = 0.015  # m, the hole sits anywhere within +-15 mm of the block's centre
 GRASP_BELOW_TCP = 0.010  # peg centre below the TCP
 SUCCESS_DISTANCE = 0.005
+
+
+def off_centre_hole_walls(block_centre: np.ndarray) -> list:
+    """Four boxes ``[(centre, half_sizes), ...]`` in the hole's frame (hole centred at
+    the origin, table at z = 0): an 80 x 80 mm block centred at ``block_centre``
+    (m, (2,)) with the 12.8 x 12.8 mm hole through it."""
+    a, depth = HOLE_HALF, HOLE_DEPTH
+    cx, cy = (float(v) for v in block_centre)
+    lo_x, hi_x = cx - BLOCK_HALF, cx + BLOCK_HALF
+    lo_y, hi_y = cy - BLOCK_HALF, cy + BLOCK_HALF
+    z, hz = depth / 2, depth / 2
+    return [
+        (((a + hi_x) / 2, cy, z), ((hi_x - a) / 2, BLOCK_HALF, hz)),  # +x, full width
+        (((lo_x - a) / 2, cy, z), ((-a - lo_x) / 2, BLOCK_HALF, hz)),  # -x, full width
+        ((0.0, (a + hi_y) / 2, z), (a, (hi_y - a) / 2, hz)),  # +y, between them
+        ((0.0, (lo_y - a) / 2, z), (a, (-a - lo_y) / 2, hz)),  # -y
+    ]
+
+
+def widest_hole_walls() -> list:
+    """Each wall of ``off_centre_hole_walls`` grown to cover all its placements."""
+    a, reach, z = HOLE_HALF, BLOCK_HALF + HOLE_OFFSET, HOLE_DEPTH / 2
+    return [
+        (((a + reach) / 2, 0.0, z), ((reach - a) / 2, reach, z)),
+        ((-(a + reach) / 2, 0.0, z), ((reach - a) / 2, reach, z)),
+        ((0.0, (a + reach) / 2, z), (a, (reach - a) / 2, z)),
+        ((0.0, -(a + reach) / 2, z), (a, (reach - a) / 2, z)),
+    ]
 
 
 class PegInHole(Task):
@@ -48,9 +76,14 @@ class PegInHole(Task):
     camera = "wrist"
     uses_gripper = False
     max_episode_steps = 150
+    front_brightness = 0.5
+    wrist_brightness = 0.5
 
     def scene(self) -> TaskScene:
-        boxes = hole_walls(HOLE_HALF, HOLE_HALF, WALL, HOLE_DEPTH)
+        # reset() sizes and places the walls of each episode. MuJoCo's mid-phase
+        # culls with bounding boxes computed once, at compile time, from these
+        # sizes: so each wall starts as the union of every place it can take.
+        boxes = widest_hole_walls()
         walls = [box_geom(f"hole_wall{i}", "solid", pos, half, 'material="block"', digits=None)
                  for i, (pos, half) in enumerate(boxes)]
         peg = f"""
@@ -66,7 +99,7 @@ class PegInHole(Task):
       {''.join(walls)}
     </body>"""
         assets = """
-    <material name="block" rgba="0.55 0.42 0.3 1"/>
+    <material name="block" rgba="0.12 0.12 0.13 1"/>
     <material name="peg" rgba="0.25 0.5 0.8 1"/>"""
         return TaskScene(worldbody=peg + hole, assets=assets)
 
@@ -74,6 +107,14 @@ class PegInHole(Task):
         d = env.data
         hole_xy = rng.uniform(-0.04, 0.04, size=2)
         d.mocap_pos[env.model.body("hole").mocapid[0]] = [hole_xy[0], hole_xy[1], 0.0]
+        # the block's outline says nothing about where the hole is in it
+        block_centre = rng.uniform(-HOLE_OFFSET, HOLE_OFFSET, size=2)
+        m = env.model
+        for i, (pos, half) in enumerate(off_centre_hole_walls(block_centre)):
+            g = m.geom(f"hole_wall{i}").id
+            m.geom_pos[g], m.geom_size[g] = pos, half
+            m.geom_rbound[g] = np.linalg.norm(half)
+            m.geom_aabb[g] = [0.0, 0.0, 0.0, *half]
         start_xy = hole_xy + rng.uniform(-0.03, 0.03, size=2)
         start_z = HOLE_DEPTH + PEG_HALF_LENGTH + GRASP_BELOW_TCP + rng.uniform(0.04, 0.07)
         tcp = np.array([start_xy[0], start_xy[1], start_z])
