@@ -1,9 +1,14 @@
 """``pih``: peg-in-hole. A square peg, held in the gripper, goes into a square hole.
 
-Geometry (metres): peg 12 x 12 x 50 mm (30 g); hole 12.8 x 12.8 mm, 20 mm deep,
-in a fixed block (0.4 mm clearance per side, 0.8 mm in all). The hole's position
-is randomised per episode within +-40 mm; the gripper starts 40-70 mm above it
-with up to 30 mm of lateral offset, holding the peg.
+Geometry (metres): peg 12 x 12 x 50 mm (30 g); hole 12.8 x 12.8 mm, 20 mm deep
+(0.4 mm clearance per side, 0.8 mm in all), through a dark 80 x 80 mm block,
+under dim light (both cameras scaled by 0.5, as in ``sorting``). The hole's
+position is randomised per episode within +-40 mm, and so is its place in the
+block (within +-15 mm of the block's centre): the block's outline says nothing
+about where the hole is, and only the dark opening itself does. The gripper
+starts 40-70 mm above the hole with up to 30 mm of lateral offset, holding the
+peg. Once the peg is over the hole it hides most of the opening from the wrist
+camera (the paper's "heavily occluded during contact-rich manipulation").
 
 Success (keypoint distance, as in ManiFeel): the centre of the peg's bottom face
 lies within 5 mm of the centre of the hole's bottom, i.e. the peg is at least
@@ -13,9 +18,10 @@ Expert (privileged state, reacts to contact): it approaches the hole with a
 2.5-4 mm lateral error in a random direction (more than the clearance, so the
 peg lands on the rim), descends until the physics reports peg-block contact,
 then lifts 3 mm, moves onto the true hole axis and inserts. The moment of
-contact is what touch shows; the direction of the correction the cameras show
-as well (``scripts/decision_probe.py``: a linear probe on the wrist image at the
-first touch finds it to a median 5 deg, on TacFF to 18 deg).
+contact is what touch shows; the direction of the correction TacFF shows to a
+median 17 deg and, at that moment, the wrist camera to 20 deg
+(``scripts/decision_probe.py``; 4.6 deg before the hole was moved off the
+block's centre, when the outline gave it away).
 """
 
 from __future__ import annotations
