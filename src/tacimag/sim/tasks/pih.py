@@ -1,7 +1,7 @@
 """``pih``: peg-in-hole. A square peg, held in the gripper, goes into a square hole.
 
 Geometry (metres): peg 12 x 12 x 50 mm (30 g); hole 12.8 x 12.8 mm, 20 mm deep
-(0.4 mm clearance per side, 0.8 mm in all), through a dark 80 x 80 mm block,
+(0.4 mm clearance per side, 0.8 mm in all), through an 80 x 80 mm block,
 under dim light (both cameras scaled by 0.5, as in ``sorting``). The hole's
 position is randomised per episode within +-40 mm, and so is its place in the
 block (within +-15 mm of the block's centre): the block's outline says nothing
@@ -19,7 +19,7 @@ Expert (privileged state, reacts to contact): it approaches the hole with a
 peg lands on the rim), descends until the physics reports peg-block contact,
 then lifts 3 mm, moves onto the true hole axis and inserts. The moment of
 contact is what touch shows; the direction of the correction TacFF shows to a
-median 17 deg and, at that moment, the wrist camera to 20 deg
+median 17 deg and, at that moment, the wrist camera to 21 deg
 (``scripts/decision_probe.py``; 4.6 deg before the hole was moved off the
 block's centre, when the outline gave it away).
 """
@@ -105,7 +105,7 @@ class PegInHole(Task):
       {''.join(walls)}
     </body>"""
         assets = """
-    <material name="block" rgba="0.12 0.12 0.13 1"/>
+    <material name="block" rgba="0.55 0.42 0.3 1"/>
     <material name="peg" rgba="0.25 0.5 0.8 1"/>"""
         return TaskScene(worldbody=peg + hole, assets=assets)
 
