@@ -1,9 +1,14 @@
 """``pih``: peg-in-hole. A square peg, held in the gripper, goes into a square hole.
 
-Geometry (metres): peg 12 x 12 x 50 mm (30 g); hole 12.8 x 12.8 mm, 20 mm deep,
-in a fixed block (0.4 mm clearance per side, 0.8 mm in all). The hole's position
-is randomised per episode within +-40 mm; the gripper starts 40-70 mm above it
-with up to 30 mm of lateral offset, holding the peg.
+Geometry (metres): peg 12 x 12 x 50 mm (30 g); hole 12.8 x 12.8 mm, 20 mm deep
+(0.4 mm clearance per side, 0.8 mm in all), through an 80 x 80 mm block,
+under dim light (both cameras scaled by 0.5, as in ``sorting``). The hole's
+position is randomised per episode within +-40 mm, and so is its place in the
+block (within +-15 mm of the block's centre): the block's outline says nothing
+about where the hole is, and only the dark opening itself does. The gripper
+starts 40-70 mm above the hole with up to 30 mm of lateral offset, holding the
+peg. Once the peg is over the hole it hides most of the opening from the wrist
+camera (the paper's "heavily occluded during contact-rich manipulation").
 
 Success (keypoint distance, as in ManiFeel): the centre of the peg's bottom face
 lies within 5 mm of the centre of the hole's bottom, i.e. the peg is at least
@@ -13,9 +18,10 @@ Expert (privileged state, reacts to contact): it approaches the hole with a
 2.5-4 mm lateral error in a random direction (more than the clearance, so the
 peg lands on the rim), descends until the physics reports peg-block contact,
 then lifts 3 mm, moves onto the true hole axis and inserts. The moment of
-contact is what touch shows; the direction of the correction the cameras show
-as well (``scripts/decision_probe.py``: a linear probe on the wrist image at the
-first touch finds it to a median 5 deg, on TacFF to 18 deg).
+contact is what touch shows; the direction of the correction TacFF shows to a
+median 17 deg and, at that moment, the wrist camera to 21 deg
+(``scripts/decision_probe.py``; 4.6 deg before the hole was moved off the
+block's centre, when the outline gave it away).
 """
 
 from __future__ import annotations
@@ -27,7 +33,6 @@ from tacimag.sim.tasks.base import (
     Expert,
     Task,
     box_geom,
-    hole_walls,
     make_action,
     move_towards,
     start_holding,
@@ -38,9 +43,38 @@ PEG_HALF = 0.006
 PEG_HALF_LENGTH = 0.025
 HOLE_HALF = 0.0064
 HOLE_DEPTH = 0.020
-WALL = 0.018
+BLOCK_HALF = 0.040  # the block is 80 x 80 mm whatever the hole's place in it
+HOLE_OFFSET = 0.015  # m, the hole sits anywhere within +-15 mm of the block's centre
 GRASP_BELOW_TCP = 0.010  # peg centre below the TCP
 SUCCESS_DISTANCE = 0.005
+
+
+def off_centre_hole_walls(block_centre: np.ndarray) -> list:
+    """Four boxes ``[(centre, half_sizes), ...]`` in the hole's frame (hole centred at
+    the origin, table at z = 0): an 80 x 80 mm block centred at ``block_centre``
+    (m, (2,)) with the 12.8 x 12.8 mm hole through it."""
+    a, depth = HOLE_HALF, HOLE_DEPTH
+    cx, cy = (float(v) for v in block_centre)
+    lo_x, hi_x = cx - BLOCK_HALF, cx + BLOCK_HALF
+    lo_y, hi_y = cy - BLOCK_HALF, cy + BLOCK_HALF
+    z, hz = depth / 2, depth / 2
+    return [
+        (((a + hi_x) / 2, cy, z), ((hi_x - a) / 2, BLOCK_HALF, hz)),  # +x, full width
+        (((lo_x - a) / 2, cy, z), ((-a - lo_x) / 2, BLOCK_HALF, hz)),  # -x, full width
+        ((0.0, (a + hi_y) / 2, z), (a, (hi_y - a) / 2, hz)),  # +y, between them
+        ((0.0, (lo_y - a) / 2, z), (a, (-a - lo_y) / 2, hz)),  # -y
+    ]
+
+
+def widest_hole_walls() -> list:
+    """Each wall of ``off_centre_hole_walls`` grown to cover all its placements."""
+    a, reach, z = HOLE_HALF, BLOCK_HALF + HOLE_OFFSET, HOLE_DEPTH / 2
+    return [
+        (((a + reach) / 2, 0.0, z), ((reach - a) / 2, reach, z)),
+        ((-(a + reach) / 2, 0.0, z), ((reach - a) / 2, reach, z)),
+        ((0.0, (a + reach) / 2, z), (a, (reach - a) / 2, z)),
+        ((0.0, -(a + reach) / 2, z), (a, (reach - a) / 2, z)),
+    ]
 
 
 class PegInHole(Task):
@@ -48,9 +82,14 @@ class PegInHole(Task):
     camera = "wrist"
     uses_gripper = False
     max_episode_steps = 150
+    front_brightness = 0.5
+    wrist_brightness = 0.5
 
     def scene(self) -> TaskScene:
-        boxes = hole_walls(HOLE_HALF, HOLE_HALF, WALL, HOLE_DEPTH)
+        # reset() sizes and places the walls of each episode. MuJoCo's mid-phase
+        # culls with bounding boxes computed once, at compile time, from these
+        # sizes: so each wall starts as the union of every place it can take.
+        boxes = widest_hole_walls()
         walls = [box_geom(f"hole_wall{i}", "solid", pos, half, 'material="block"', digits=None)
                  for i, (pos, half) in enumerate(boxes)]
         peg = f"""
@@ -74,6 +113,14 @@ class PegInHole(Task):
         d = env.data
         hole_xy = rng.uniform(-0.04, 0.04, size=2)
         d.mocap_pos[env.model.body("hole").mocapid[0]] = [hole_xy[0], hole_xy[1], 0.0]
+        # the block's outline says nothing about where the hole is in it
+        block_centre = rng.uniform(-HOLE_OFFSET, HOLE_OFFSET, size=2)
+        m = env.model
+        for i, (pos, half) in enumerate(off_centre_hole_walls(block_centre)):
+            g = m.geom(f"hole_wall{i}").id
+            m.geom_pos[g], m.geom_size[g] = pos, half
+            m.geom_rbound[g] = np.linalg.norm(half)
+            m.geom_aabb[g] = [0.0, 0.0, 0.0, *half]
         start_xy = hole_xy + rng.uniform(-0.03, 0.03, size=2)
         start_z = HOLE_DEPTH + PEG_HALF_LENGTH + GRASP_BELOW_TCP + rng.uniform(0.04, 0.07)
         tcp = np.array([start_xy[0], start_xy[1], start_z])
