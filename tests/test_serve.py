@@ -379,10 +379,17 @@ def test_cli_serve_prints_its_address_and_stops_on_ctrl_c(runs, capsys):
         finally:
             signal.pthread_kill(threading.main_thread().ident, signal.SIGINT)
 
-    thread = threading.Thread(target=client)
-    thread.start()
-    assert main(["serve", "--run", str(runs["vision"]), "--port", str(port)]) == 0
-    thread.join()
+    # A process started in the background by a non-interactive shell (`cmd &`, as CI
+    # may be) inherits SIGINT ignored, and Python then keeps it ignored: give the
+    # test the handler an interactive Ctrl-C meets.
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        thread = threading.Thread(target=client)
+        thread.start()
+        assert main(["serve", "--run", str(runs["vision"]), "--port", str(port)]) == 0
+        thread.join()
+    finally:
+        signal.signal(signal.SIGINT, previous)
     out = capsys.readouterr().out
     assert f"at ws://127.0.0.1:{port} (no token; Ctrl-C stops)" in out and "stopped" in out
     assert acted == [(6,)]
