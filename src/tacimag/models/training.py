@@ -87,8 +87,8 @@ def check_run_folder(out_dir: Path, identity: dict) -> None:
 def make_optimizer(parameters: list[nn.Parameter], lr: float,
                    weight_decay: float = 0.0) -> torch.optim.AdamW:
     """AdamW with the fused kernel: one pass over all ~170 parameter tensors instead
-    of a loop of small ops (measured on 2 cores: 4 ms instead of 18 ms a step for
-    the quick policy; BENCHMARKS.md)."""
+    of a loop of small ops (the quick vision policy's train step: 102-107 ms
+    instead of 114-122 ms on 2 cores; BENCHMARKS.md)."""
     return torch.optim.AdamW(parameters, lr=lr, weight_decay=weight_decay, fused=True)
 
 
