@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from tacimag.models.encoders import SpatialSoftmax, make_image_encoder
-from tacimag.policy.model import widened_range
+from tacimag.policy.model import ForceFieldEncoder, widened_range
 
 
 def test_spatial_softmax_finds_a_bright_spot():
@@ -50,3 +50,28 @@ def test_widened_range_keeps_wide_ranges_and_widens_narrow_ones():
     low, high = widened_range(np.array([-0.5, 0.999]), np.array([0.5, 1.0]), np.array([0.2, 0.2]))
     assert low.tolist() == pytest.approx([-0.5, 0.8995])
     assert high.tolist() == pytest.approx([0.5, 1.0995])
+
+
+def _pressed_field(row: int, col: int) -> torch.Tensor:
+    """(1, 3, 10, 14) normalised TacFF: a 2 x 2 patch of normal force at (row, col)."""
+    field = torch.zeros(1, 3, 10, 14)
+    field[0, 2, row:row + 2, col:col + 2] = 3.0
+    return field
+
+
+def test_force_field_encoder_keeps_where_the_pad_is_pressed():
+    torch.manual_seed(0)
+    flatten, mean = ForceFieldEncoder(pool="flatten"), ForceFieldEncoder(pool="mean")
+    # the same patch, moved by an even number of cells and kept clear of the
+    # borders: a convolution's features move with it, so their mean hardly
+    # changes (only through the zero padding at the borders); the flattened map does
+    left, right = _pressed_field(4, 2), _pressed_field(4, 8)
+    with torch.no_grad():
+        moved_mean = (mean(left) - mean(right)).abs().max()
+        moved_flatten = (flatten(left) - flatten(right)).abs().max()
+    assert moved_flatten > 10 * moved_mean
+
+
+def test_force_field_encoder_refuses_an_unknown_pool():
+    with pytest.raises(ValueError, match="flatten or mean"):
+        ForceFieldEncoder(pool="max")

@@ -42,6 +42,11 @@ class PolicyConfig:
             Diffusion Policy; keeps where things are) or ``mean``.
         image_size: the camera image is resized to this (H, W) before the crop
             (None: the dataset's resolution). 64 x 64 costs ~half of 96 x 96.
+        force_field_pool: how the TacFF encoder ends: ``flatten`` (keeps where
+            on the pad the force is; the default since 2026-12-17) or ``mean``
+            (a global average; the policies of the studies before). On ``pih``
+            the direction of the correction lies in where the rim presses on
+            the pad (``policy.model.ForceFieldEncoder``).
         crop: random-crop fraction for the camera (centre crop at inference).
         tactile_image_size: TacRGB is resized to this (H, W) before encoding.
         n_obs_steps, horizon, n_action_steps: see the module docstring.
@@ -73,6 +78,7 @@ class PolicyConfig:
     encoder: str = "small"
     pool: str = "spatial_softmax"
     image_size: tuple[int, int] | None = (64, 64)
+    force_field_pool: str = "flatten"
     crop: float = 0.9
     tactile_image_size: tuple[int, int] = (60, 80)
     n_obs_steps: int = 2
@@ -157,6 +163,9 @@ class PolicyConfig:
             raise ValueError(f"imagination_samples must be >= 0, got {self.imagination_samples}")
         if self.prediction_type not in ("epsilon", "sample"):
             raise ValueError("prediction_type must be 'epsilon' or 'sample'")
+        if self.force_field_pool not in ("flatten", "mean"):
+            raise ValueError(f"force_field_pool must be 'flatten' or 'mean', "
+                             f"got {self.force_field_pool!r}")
         if self.mixed_precision not in ("no", "bf16"):
             raise ValueError("mixed_precision must be 'no' or 'bf16'")
 
@@ -167,4 +176,6 @@ class PolicyConfig:
     def from_dict(cls, data: dict) -> PolicyConfig:
         from tacimag.models.checkpoint import config_from_dict
 
+        # saved before the field existed: those policies averaged the force field
+        data = {"force_field_pool": "mean", **data}
         return config_from_dict(cls, data, ("down_dims", "tactile_image_size", "image_size"))

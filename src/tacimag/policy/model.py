@@ -62,19 +62,38 @@ class PolicySpec:
 
 
 class ForceFieldEncoder(nn.Module):
-    """(B, 3, 10, 14) normalised TacFF -> (B, out_dim)."""
+    """(B, 3, 10, 14) normalised TacFF -> (B, out_dim).
 
-    def __init__(self, out_dim: int = 64):
+    Two convolutions, then ``pool``:
+
+    * ``flatten`` (quick and paper presets): every cell of the (64, 5, 7) map
+      feeds the projection, so the encoder keeps *where* on the pad the force
+      is: the field's centroid and gradient tell how a held part is tilted or
+      which edge of it meets a rim (``pih``'s correction direction).
+    * ``mean``: a global average, as before 2026-12-17: nearly invariant to
+      where the force is, it keeps only what a texture or a total says
+      (``sorting``'s dimples and weight); policies saved without the field load
+      with it.
+    """
+
+    def __init__(self, out_dim: int = 64, pool: str = "flatten",
+                 field_shape: tuple[int, int] = (10, 14)):
         super().__init__()
+        if pool not in ("flatten", "mean"):
+            raise ValueError(f"force-field pool must be flatten or mean, got {pool!r}")
         self.net = nn.Sequential(
             nn.Conv2d(3, 32, 3, padding=1), nn.GroupNorm(4, 32), nn.Mish(),
             nn.Conv2d(32, 64, 3, stride=2, padding=1), nn.GroupNorm(8, 64), nn.Mish(),
         )
-        self.proj = nn.Linear(64, out_dim)
+        self.pool = pool
+        h, w = ((n + 1) // 2 for n in field_shape)  # the stride-2 convolution's output
+        self.proj = nn.Linear(64 * h * w if pool == "flatten" else 64, out_dim)
         self.out_dim = out_dim
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.proj(self.net(x).mean(dim=(2, 3)))
+        features = self.net(x)
+        pooled = features.flatten(1) if self.pool == "flatten" else features.mean(dim=(2, 3))
+        return self.proj(pooled)
 
 
 def resize_camera(camera: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
@@ -110,7 +129,8 @@ class DiffusionPolicy(nn.Module):
         feature_dim = self.vision_encoder.out_dim + len(spec.state_min)
         self.tactile_encoder = None
         if spec.tactile_modality == "tacff":
-            self.tactile_encoder = ForceFieldEncoder()
+            self.tactile_encoder = ForceFieldEncoder(pool=config.force_field_pool,
+                                                     field_shape=spec.tactile_shape[:2])
         elif spec.tactile_modality == "tacrgb":
             self.tactile_encoder = make_image_encoder(config.encoder, config.pool)
         if self.tactile_encoder is not None:
