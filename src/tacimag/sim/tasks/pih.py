@@ -47,6 +47,8 @@ BLOCK_HALF = 0.040  # the block is 80 x 80 mm whatever the hole's place in it
 HOLE_OFFSET = 0.015  # m, the hole sits anywhere within +-15 mm of the block's centre
 GRASP_BELOW_TCP = 0.010  # peg centre below the TCP
 SUCCESS_DISTANCE = 0.005
+SLIDE_STEP = 0.001  # m per step while the expert slides the peg along the rim
+PRESS_DEPTH = 0.0002  # m: how far below the TCP the sliding expert holds its target
 
 
 def off_centre_hole_walls(block_centre: np.ndarray) -> list:
@@ -179,10 +181,14 @@ class PegInHoleExpert(Expert):
             step = move_towards(tcp, target, 0.002)
             if self._touching() or bottom[2] < HOLE_DEPTH - 0.003:
                 self.phase = "correct"
-                self.correct_z = max(bottom[2], HOLE_DEPTH) + 0.003
         elif self.phase == "correct":
-            target = np.array([*hole[:2], self.correct_z]) + offset
-            step = move_towards(tcp, target, 0.004)
+            # slide towards the hole with the peg pressed lightly on the rim (the
+            # gripper's target held PRESS_DEPTH below the TCP), so that every
+            # observation until the peg drops in shows which side of the peg the
+            # rim supports, i.e. which way the hole is
+            lateral = move_towards(bottom[:2], hole[:2], SLIDE_STEP)
+            press = (tcp[2] - PRESS_DEPTH - env.data.mocap_pos[0][2]) / 0.01
+            step = np.array([*lateral, np.clip(press, -1.0, 1.0)])
             if np.linalg.norm(bottom[:2] - hole[:2]) < 0.0004:
                 self.phase = "insert"
         else:  # insert
