@@ -15,8 +15,11 @@ cross-validation) from that observation to the decision:
   held-out accuracy (a blind guess: the larger class's share).
 
 A linear probe is a lower bound on what a policy's encoder can read.
+``--after K`` probes the observation K steps after the first touch instead,
+against the correction still needed then: whether the cue lasts while the
+expert corrects, or shows in the one frame of the touch only.
 
-    python scripts/decision_probe.py --task pih --episodes 300
+    python scripts/decision_probe.py --task pih --episodes 300 [--after 3]
 """
 
 from __future__ import annotations
@@ -40,19 +43,31 @@ def needed_correction(env) -> np.ndarray:
     return task.port_mouth(env)[0][:2] - task.plug_tip(env)[0][:2]
 
 
-def record(task: str, episodes: int) -> tuple[dict[str, np.ndarray], np.ndarray]:
-    """Observations at the decision and the decision: (sensor -> (N, D), (N, k))."""
+def record(task: str, episodes: int, after: int = 0) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """Observations at the decision and the decision: (sensor -> (N, D), (N, k)).
+
+    With ``after`` > 0 (insertion tasks): the observation that many steps after
+    the decision, and the correction still needed then; episodes whose
+    correction is over by then are left out.
+    """
     env = make(task)
     observed = {key: [] for key in SENSORS}
     decisions = []
     for seed in range(episodes):
         obs, _ = env.reset(seed=seed)
         expert = env.task.expert(env, np.random.default_rng(seed))
+        since = None  # steps since the decision
         for _ in range(env.task.max_episode_steps):
             before = expert.phase
             obs, *_ = env.step(expert.act(obs))
             if task in INSERTION:
-                decided = before == "descend" and expert.phase == "correct"
+                if since is None and before == "descend" and expert.phase == "correct":
+                    since = 0
+                elif since is not None:
+                    since += 1
+                if since is not None and expert.phase != "correct":
+                    break  # corrected before ``after`` steps
+                decided = since == after
                 decision = needed_correction(env)
             else:
                 # the first step both pads feel the ball: grasped, not yet lifted
@@ -89,8 +104,10 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--task", required=True, choices=INSERTION + SORTING)
     parser.add_argument("--episodes", type=int, default=300)
+    parser.add_argument("--after", type=int, default=0,
+                        help="insertion tasks: probe this many steps after the first touch")
     args = parser.parse_args()
-    observed, decisions = record(args.task, args.episodes)
+    observed, decisions = record(args.task, args.episodes, args.after)
     print(f"{args.task}: {len(decisions)} decisions from {args.episodes} expert episodes")
     for key in SENSORS:
         predicted = ridge_predictions(observed[key], decisions)

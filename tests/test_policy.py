@@ -270,7 +270,7 @@ def test_unknown_tactile_configuration_is_refused():
 
 def test_a_config_saved_before_the_force_field_pool_loads_with_the_mean_it_was_trained_with():
     saved = PolicyConfig.quick("ff_real").to_dict()
-    del saved["force_field_pool"]  # config.json files written before 2026-12-17
+    del saved["force_field_pool"]  # config.json files written before the field existed
     assert PolicyConfig.from_dict(saved).force_field_pool == "mean"
     assert PolicyConfig.quick("ff_real").force_field_pool == "flatten"
     with pytest.raises(ValueError, match="force_field_pool"):

@@ -43,10 +43,10 @@ class PolicyConfig:
         image_size: the camera image is resized to this (H, W) before the crop
             (None: the dataset's resolution). 64 x 64 costs ~half of 96 x 96.
         force_field_pool: how the TacFF encoder ends: ``flatten`` (keeps where
-            on the pad the force is; the default since 2026-12-17) or ``mean``
-            (a global average; the policies of the studies before). On ``pih``
-            the direction of the correction lies in where the rim presses on
-            the pad (``policy.model.ForceFieldEncoder``).
+            on the pad the force is; the default) or ``mean`` (a global
+            average; the policies of the earlier studies). On ``pih`` the
+            direction of the correction lies in where the rim presses on the
+            pad (``policy.model.ForceFieldEncoder``).
         crop: random-crop fraction for the camera (centre crop at inference).
         tactile_image_size: TacRGB is resized to this (H, W) before encoding.
         n_obs_steps, horizon, n_action_steps: see the module docstring.

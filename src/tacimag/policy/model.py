@@ -70,7 +70,7 @@ class ForceFieldEncoder(nn.Module):
       feeds the projection, so the encoder keeps *where* on the pad the force
       is: the field's centroid and gradient tell how a held part is tilted or
       which edge of it meets a rim (``pih``'s correction direction).
-    * ``mean``: a global average, as before 2026-12-17: nearly invariant to
+    * ``mean``: a global average, as in the earlier studies: nearly invariant to
       where the force is, it keeps only what a texture or a total says
       (``sorting``'s dimples and weight); policies saved without the field load
       with it.

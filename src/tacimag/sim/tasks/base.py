@@ -211,7 +211,12 @@ def hole_walls(half_x: float, half_y: float, wall: float, depth: float) -> list:
 
 # ---------------------------------------------------------------- held-part insertion
 class InsertionExpert(Expert):
-    """Approach with a lateral error, touch, lift, correct onto the axis, insert.
+    """Approach with a lateral error, touch, slide onto the axis on the rim, insert.
+
+    After the touch the plug's tip slides along the rim towards the axis,
+    ``slide_step`` a step, pressed lightly (the gripper's target held
+    ``press_depth`` below the TCP), so that every frame of the correction shows
+    on the pad where the rim holds the part, not only the frame of the touch.
 
     The task provides ``plug_tip(env)`` and ``port_mouth(env)`` (a point and a
     yaw each: the plug's reference point and where it enters the port) and
@@ -220,7 +225,8 @@ class InsertionExpert(Expert):
 
     error_range = (0.0025, 0.004)  # m, lateral approach error
     hover = 0.005  # m above the mouth before descending
-    lift = 0.0015  # m above the rim for the correction
+    slide_step = 0.001  # m per step along the rim during the correction
+    press_depth = 0.0001  # m the gripper's target is held below the TCP while sliding
     axis_tolerance = 0.0001  # m, lateral error accepted before inserting
     yaw_tolerance = 0.004  # rad
     yaw_period = 2 * np.pi  # the plug's symmetry about its axis
@@ -270,10 +276,11 @@ class InsertionExpert(Expert):
             position = self._position_action(tip, goal, self.descend_step)
             if touching or tip[2] < mouth[2] - 0.003:
                 self.phase = "correct"
-                self.correct_z = max(tip[2], mouth[2]) + self.lift
         elif self.phase == "correct":
-            goal = np.array([*mouth[:2], self.correct_z])
-            position = self._position_action(tip, goal, 0.004)
+            goal = np.array([*mouth[:2], tip[2]])
+            position = self._position_action(tip, goal, self.slide_step)
+            pressed_z = env.tcp_pos[2] - self.press_depth
+            position[2] = np.clip((pressed_z - env.data.mocap_pos[0][2]) / 0.01, -1.0, 1.0)
             if lateral < self.axis_tolerance and abs(yaw_error) < self.yaw_tolerance:
                 self.phase = "insert"
         else:  # insert: push down, keep the tip on the axis

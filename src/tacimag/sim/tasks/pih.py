@@ -16,12 +16,16 @@ lies within 5 mm of the centre of the hole's bottom, i.e. the peg is at least
 
 Expert (privileged state, reacts to contact): it approaches the hole with a
 2.5-4 mm lateral error in a random direction (more than the clearance, so the
-peg lands on the rim), descends until the physics reports peg-block contact,
-then lifts 3 mm, moves onto the true hole axis and inserts. The moment of
-contact is what touch shows; the direction of the correction TacFF shows to a
-median 17 deg and, at that moment, the wrist camera to 21 deg
-(``scripts/decision_probe.py``; 4.6 deg before the hole was moved off the
-block's centre, when the outline gave it away).
+peg lands on the rim) and descends until the physics reports peg-block contact.
+Then it slides the peg along the rim towards the hole, 1 mm a step, pressed
+lightly (its target held 0.2 mm below the TCP: ~4 N), until the peg is over the
+hole, and inserts. While it slides, the rim supports one side of the peg's
+bottom face: every frame of the correction shows on the pad which way the hole
+is. The expert of the earlier studies lifted 3 mm after the touch and moved
+across in the air, so that the direction showed in one frame only, the one of
+the touch (a linear probe on that frame: TacFF 17 deg, wrist camera 21 deg,
+``scripts/decision_probe.py``), and neither policy learnt it from 45
+demonstrations (vision 25%, ff_real 22%; ``docs/results.md``).
 """
 
 from __future__ import annotations
