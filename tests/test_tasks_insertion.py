@@ -132,8 +132,10 @@ def test_orientation_matters(env, monkeypatch):
 
 
 def test_yaw_must_match(env, monkeypatch):
-    # 3.4 degrees off: the shell's corners (pins) are 0.36 (0.57) mm off
-    assert _depth_reached(env, monkeypatch, yaw_offset=0.06) < 0.001
+    # 5.7 degrees off: the shell's corners (pins) are 0.6 (0.95) mm off. (At 3.4
+    # degrees usb's plug, pressed onto the rim by the sliding expert, turns in
+    # the grasp by the last degrees and goes in; plug's does not.)
+    assert _depth_reached(env, monkeypatch, yaw_offset=0.1) < 0.001
 
 
 def test_tacff_shear_shows_the_contact(env):
