@@ -79,6 +79,7 @@ SUCCESS_DISTANCE = 0.003
 SUCCESS_PHASE = np.deg2rad(6.0)
 SUCCESS_TILT = np.deg2rad(10.0)
 CARRY_Z = 0.070  # gear centre while carried: its bottom 25 mm above the shaft top
+PRESS_DEPTH = 0.0002  # m below the TCP the expert holds its target while correcting
 
 
 def contact_force_between(env, geoms_a: np.ndarray, geoms_b: np.ndarray) -> float:
@@ -426,6 +427,12 @@ class GearAssemblyExpert(Expert):
         else:
             target, yaw_target, max_step = self._place(tcp, gear, offset, seat, gripper_yaw)
         step = move_towards(tcp, target, max_step)
+        if self.phase in ("centre", "align"):
+            # correct with the gear kept lightly pressed on what it touched (the
+            # gripper's target held PRESS_DEPTH below the TCP), so that every
+            # frame of the correction shows the contact on the pads
+            pressed_z = tcp[2] - PRESS_DEPTH
+            step[2] = np.clip((pressed_z - env.data.mocap_pos[0][2]) / 0.01, -1.0, 1.0)
         rotation = rotation_towards(env.tcp_quat, yaw_quat(yaw_target), gain=1.0)
         return make_action(step, rotation, grip)
 
