@@ -268,13 +268,17 @@ def test_unknown_tactile_configuration_is_refused():
         PolicyConfig.quick("touch").validate()
 
 
-def test_a_config_saved_before_the_force_field_pool_loads_with_the_mean_it_was_trained_with():
+def test_a_config_saved_before_the_force_field_settings_loads_as_it_was_trained():
     saved = PolicyConfig.quick("ff_real").to_dict()
-    del saved["force_field_pool"]  # config.json files written before the field existed
-    assert PolicyConfig.from_dict(saved).force_field_pool == "mean"
-    assert PolicyConfig.quick("ff_real").force_field_pool == "flatten"
+    del saved["force_field_pool"], saved["force_field_input"]  # files of the earlier studies
+    old = PolicyConfig.from_dict(saved)
+    assert (old.force_field_pool, old.force_field_input) == ("mean", "linear")
+    new = PolicyConfig.quick("ff_real")
+    assert (new.force_field_pool, new.force_field_input) == ("flatten", "asinh")
     with pytest.raises(ValueError, match="force_field_pool"):
         PolicyConfig.quick("ff_real", force_field_pool="max").validate()
+    with pytest.raises(ValueError, match="force_field_input"):
+        PolicyConfig.quick("ff_real", force_field_input="log").validate()
 
 
 def test_newcombe_interval_known_values():

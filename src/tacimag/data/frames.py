@@ -11,6 +11,7 @@ import numpy as np
 from tacimag.data.store import DatasetError, EpisodeStore
 
 STATE_KEYS = ("ee_pos", "ee_quat")
+TARGET_KEY = "ee_target_pos"
 GRIPPER_KEY = "gripper"
 
 
@@ -33,13 +34,20 @@ def split_episodes(n_episodes: int, val_fraction: float = 0.1, seed: int = 0
 
 
 def state_keys(store: EpisodeStore) -> tuple[str, ...]:
-    """Proprioception keys: ee_pos ++ ee_quat (++ gripper where the task uses it)."""
+    """Proprioception keys: ee_pos ++ ee_quat (++ ee_target_pos where the store has it)
+    (++ gripper where the task uses it).
+
+    ``ee_target_pos`` (the commanded TCP position) is in every store the simulator
+    has written since it was observed; stores written before, and imported ones,
+    go without it.
+    """
     keys = set(store.keys())
     missing = [k for k in STATE_KEYS if k not in keys]
     if missing:
         raise DatasetError(store.path, f"no proprioception key(s) {missing}")
+    target = (TARGET_KEY,) if TARGET_KEY in keys else ()
     uses_gripper = int(store.attrs.get("action_dim", 6)) == 7 and GRIPPER_KEY in keys
-    return STATE_KEYS + ((GRIPPER_KEY,) if uses_gripper else ())
+    return STATE_KEYS + target + ((GRIPPER_KEY,) if uses_gripper else ())
 
 
 def load_frames(store: EpisodeStore, keys: list[str], episodes: list[int]) -> dict[str, np.ndarray]:

@@ -199,6 +199,7 @@ KNOWN_KEYS: dict[str, tuple[np.dtype, Any, str]] = {
     "tactile_ff": (np.dtype(np.float32), _image_shape, "HxWx3 float32 (10x14x3 by default)"),
     "ee_pos": (np.dtype(np.float32), {(3,)}, "(3,) float32"),
     "ee_quat": (np.dtype(np.float32), {(4,)}, "(4,) float32 wxyz"),
+    "ee_target_pos": (np.dtype(np.float32), {(3,)}, "(3,) float32 metres"),
     "gripper": (np.dtype(np.float32), {(1,)}, "(1,) float32"),
     "action": (np.dtype(np.float32), {(6,), (7,)}, "(6,) or (7,) float32"),
 }

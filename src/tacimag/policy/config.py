@@ -47,6 +47,12 @@ class PolicyConfig:
             average; the policies of the earlier studies). On ``pih`` the
             direction of the correction lies in where the rim presses on the
             pad (``policy.model.ForceFieldEncoder``).
+        force_field_input: what the TacFF encoder reads: ``asinh`` of the
+            standardised field (the default) or the standardised field itself
+            (``linear``; the earlier studies). Standardised by the dataset's
+            per-channel mean and std, a pressed taxel reaches hundreds of
+            standard deviations (pih: shear up to 330); asinh keeps sign and
+            order and grows only logarithmically beyond 1.
         crop: random-crop fraction for the camera (centre crop at inference).
         tactile_image_size: TacRGB is resized to this (H, W) before encoding.
         n_obs_steps, horizon, n_action_steps: see the module docstring.
@@ -79,6 +85,7 @@ class PolicyConfig:
     pool: str = "spatial_softmax"
     image_size: tuple[int, int] | None = (64, 64)
     force_field_pool: str = "flatten"
+    force_field_input: str = "asinh"
     crop: float = 0.9
     tactile_image_size: tuple[int, int] = (60, 80)
     n_obs_steps: int = 2
@@ -163,6 +170,9 @@ class PolicyConfig:
             raise ValueError(f"imagination_samples must be >= 0, got {self.imagination_samples}")
         if self.prediction_type not in ("epsilon", "sample"):
             raise ValueError("prediction_type must be 'epsilon' or 'sample'")
+        if self.force_field_input not in ("asinh", "linear"):
+            raise ValueError(f"force_field_input must be 'asinh' or 'linear', "
+                             f"got {self.force_field_input!r}")
         if self.force_field_pool not in ("flatten", "mean"):
             raise ValueError(f"force_field_pool must be 'flatten' or 'mean', "
                              f"got {self.force_field_pool!r}")
@@ -176,6 +186,7 @@ class PolicyConfig:
     def from_dict(cls, data: dict) -> PolicyConfig:
         from tacimag.models.checkpoint import config_from_dict
 
-        # saved before the field existed: those policies averaged the force field
-        data = {"force_field_pool": "mean", **data}
+        # saved before these fields existed: those policies read the standardised
+        # force field as it was and averaged it
+        data = {"force_field_pool": "mean", "force_field_input": "linear", **data}
         return config_from_dict(cls, data, ("down_dims", "tactile_image_size", "image_size"))

@@ -180,6 +180,11 @@ class DiffusionPolicy(nn.Module):
             tactile = given.reshape(b * t, *given.shape[2:])
             if self.spec.tactile_modality == "tacff":
                 x = (tactile.float() - self.tactile_mean) / self.tactile_std
+                if self.config.force_field_input == "asinh":
+                    # the field is heavy-tailed (a pressed taxel reaches hundreds of
+                    # standard deviations): asinh is linear near zero, logarithmic
+                    # beyond, so one hard press no longer drowns the pattern
+                    x = torch.asinh(x)
                 features.append(self.tactile_encoder(x.permute(0, 3, 1, 2)))
             else:
                 x = uint8_to_unit(tactile)
@@ -230,7 +235,8 @@ class DiffusionPolicy(nn.Module):
 # rotation, +-0.003 action units; the quaternion, +-1e-3) would otherwise turn
 # its noise into full-scale inputs and targets.
 MIN_ACTION_RANGE = 0.2  # action units (the env's actions lie in [-1, 1])
-MIN_STATE_RANGE = {"ee_pos": 0.01, "ee_quat": 0.2, "gripper": 0.002}  # m, unit quaternion, m
+MIN_STATE_RANGE = {"ee_pos": 0.01, "ee_quat": 0.2, "ee_target_pos": 0.01,
+                   "gripper": 0.002}  # m, unit quaternion, m, m
 
 
 def widened_range(low: np.ndarray, high: np.ndarray, min_range: np.ndarray | float

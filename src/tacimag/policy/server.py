@@ -60,6 +60,7 @@ DEFAULT_PORT = 8765
 # proprioception keys of the observation contract (DESIGN.md): shape, unit
 STATE_CONTRACT = {"ee_pos": ((3,), "metres"),
                   "ee_quat": ((4,), "unit quaternion (w, x, y, z)"),
+                  "ee_target_pos": ((3,), "commanded TCP position, metres"),
                   "gripper": ((1,), "finger opening, metres")}
 # observation keys a run may not read but a robot may still send (dropped, never refused);
 # tactile keys by prefix (a sensor on each finger adds _left / _right)

@@ -139,6 +139,9 @@ class TacimagEnv(gym.Env):
             )
         out["ee_pos"] = spaces.Box(-np.inf, np.inf, (3,), np.float32)
         out["ee_quat"] = spaces.Box(-1.0, 1.0, (4,), np.float32)
+        # actions move the target within the workspace (``_apply_action`` clips it)
+        out["ee_target_pos"] = spaces.Box(WORKSPACE_LOW.astype(np.float32),
+                                          WORKSPACE_HIGH.astype(np.float32), (3,), np.float32)
         out["gripper"] = spaces.Box(0.0, 2 * FINGER_TRAVEL, (1,), np.float32)
         return out
 
@@ -369,6 +372,10 @@ class TacimagEnv(gym.Env):
             obs["tactile_ff" + sensor.suffix] = field
         obs["ee_pos"] = self.tcp_pos.astype(np.float32)
         obs["ee_quat"] = self.tcp_quat.astype(np.float32)
+        # the commanded TCP position (the controller's target, which actions move):
+        # a robot's controller knows it; without it a policy cannot tell how far a
+        # blocked gripper's target has run ahead, i.e. how hard it is pressing
+        obs["ee_target_pos"] = self.data.mocap_pos[0].astype(np.float32)
         # MuJoCo's soft joint limits let a finger overshoot its travel slightly
         # under load; the observation stays in the declared range
         opening = min(max(self.opening, 0.0), 2 * FINGER_TRAVEL)
