@@ -75,6 +75,43 @@ def test_stored_episode_matches_a_replay_of_its_seed(tmp_path):
     assert episode["tactile_ff"].dtype == np.float32
 
 
+def _target_steps(episode) -> np.ndarray:
+    """(T - 1, 3) m: how far the commanded TCP position moved at each stored step."""
+    return np.diff(episode["ee_target_pos"], axis=0)
+
+
+def test_action_noise_disturbs_the_executed_action_and_records_the_experts(tmp_path):
+    plain = collect("pih", 1, str(tmp_path / "plain.zarr"), seed=3, render_cameras=False)
+    noisy = collect("pih", 1, str(tmp_path / "noisy.zarr"), seed=3, render_cameras=False,
+                    action_noise=0.15)
+    assert "action_noise" not in plain.attrs and noisy.attrs["action_noise"] == 0.15
+    for store, noise in ((plain, 0.0), (noisy, 0.15)):
+        episode = store.episode(0)
+        recorded = 0.01 * episode["action"][:-1, :3]  # m: the position part of each action
+        # an action moves the commanded position by 0.01 m per unit (the target never
+        # runs more than 20 mm ahead of the TCP, far beyond what the expert asks)
+        error = _target_steps(episode) - recorded
+        if noise == 0.0:
+            assert np.abs(error).max() < 1e-6  # what was executed is what was recorded
+        else:
+            # executed = recorded + N(0, 0.15 units = 1.5 mm): the difference has that spread
+            assert abs(error.mean()) < 0.0005 and 0.0012 < error.std() < 0.0018
+
+
+def test_policies_of_simulator_stores_read_the_commanded_position(tmp_path):
+    from tacimag.data.frames import state_keys
+
+    store = collect("pih", 1, str(tmp_path / "s.zarr"), seed=0, render_cameras=False)
+    assert state_keys(store) == ("ee_pos", "ee_quat", "ee_target_pos")
+
+
+def test_bad_action_noise_is_refused(tmp_path, capsys):
+    code, _, err = run_cli(capsys, "collect", "--task", "pih", "--episodes", "1",
+                           "--out", str(tmp_path / "x.zarr"), "--action-noise", "nan")
+    assert code == 2 and "action_noise" in one_error_line(err)
+    assert not (tmp_path / "x.zarr").exists()
+
+
 @pytest.mark.parametrize(
     "argv, expected",
     [

@@ -68,7 +68,8 @@ def cmd_collect(args) -> int:
     mode = "overwrite" if args.overwrite else "append" if args.append else "x"
     # everything is checked before the progress bar opens and the store is touched
     check_collect_args(args.task, args.episodes, seed=args.seed, workers=args.workers,
-                       preset=args.preset, **_sim_overrides(args))
+                       preset=args.preset, action_noise=args.action_noise,
+                       **_sim_overrides(args))
     if mode == "x" and os.path.lexists(args.out):
         raise DatasetError(args.out, "already exists; pass --overwrite to replace it "
                                      "or --append to add episodes to it")
@@ -85,7 +86,7 @@ def cmd_collect(args) -> int:
         store = collect(args.task, args.episodes, args.out, seed=args.seed,
                         workers=args.workers, mode=mode, preset=args.preset,
                         keep_failures=args.keep_failures, progress=progress,
-                        **_sim_overrides(args))
+                        action_noise=args.action_noise, **_sim_overrides(args))
     finally:
         close()
     rate = expert_success_rate(store)
@@ -481,6 +482,9 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--append", action="store_true", help="add episodes to an existing store")
     p.add_argument("--keep-failures", action="store_true",
                    help="also store episodes where the expert failed")
+    p.add_argument("--action-noise", type=float, default=0.0,
+                   help="execute the expert's position actions plus Gaussian noise of this "
+                        "sigma (action units) and record the expert's own (DART); default 0")
     _add_sim_options(p)
     p.set_defaults(func=cmd_collect)
 
