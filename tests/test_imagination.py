@@ -10,6 +10,7 @@ import torch
 from tacimag.checksum import sealed
 from tacimag.cli import main
 from tacimag.data import EpisodeStore
+from tacimag.data.frames import state_keys
 from tacimag.imagination.config import ImaginationConfig
 from tacimag.imagination.pretrained import load_pretrained
 from tacimag.imagination.train import train_imagination
@@ -72,7 +73,7 @@ def trained(data, tmp_path_factory):
 
 def obs_batch(store, n=3):
     ep = store.episode(0)
-    return {k: ep[k][:n] for k in ("rgb_wrist", "ee_pos", "ee_quat")}
+    return {k: ep[k][:n] for k in ("rgb_wrist", *state_keys(store))}
 
 
 @pytest.mark.parametrize("modality, shape, dtype", [("tacff", (3, 10, 14, 3), np.float32),
@@ -138,7 +139,7 @@ def test_overfit_few_samples_loss_falls_and_samples_correlate(tmp_path):
     model = load_pretrained(out)
     store = EpisodeStore.open(str(path))
     ep = store.episode(0)
-    obs = {k: ep[k] for k in ("rgb_wrist", "ee_pos", "ee_quat")}
+    obs = {k: ep[k] for k in ("rgb_wrist", *state_keys(store))}
     imagined = model.imagine(obs, generator=torch.Generator().manual_seed(0))
     real = ep["tactile_ff"]
     corr = np.corrcoef(real.ravel(), imagined.ravel())[0, 1]

@@ -302,7 +302,8 @@ def test_frames_resized_once_before_training_encode_as_a_query_does(world, runs)
 
     policy = load_policy(runs["vision"]).eval()
     size = policy.config.image_size
-    ep = EpisodeStore.open(world["data"]).episode(0, keys=["rgb_wrist", "ee_pos", "ee_quat"])
+    state_keys = list(policy.spec.state_keys)
+    ep = EpisodeStore.open(world["data"]).episode(0, keys=["rgb_wrist", *state_keys])
     raw = ep["rgb_wrist"][:6]
     assert raw.shape[1:3] != tuple(size)
     once = _resized(raw, size, chunk=4)  # chunked as a large dataset would be
@@ -311,7 +312,7 @@ def test_frames_resized_once_before_training_encode_as_a_query_does(world, runs)
     def two_steps(frames):  # (6, ...) -> (3, T_obs=2, ...)
         return torch.from_numpy(np.stack([frames[:3], frames[3:6]], 1))
 
-    state = {k: two_steps(ep[k][:6]) for k in ("ee_pos", "ee_quat")}
+    state = {k: two_steps(ep[k][:6]) for k in state_keys}
     with torch.no_grad():
         from_raw = policy.encode({**state, "rgb_wrist": two_steps(raw)}, train=False)
         from_once = policy.encode({**state, "rgb_wrist": two_steps(once)}, train=False)

@@ -59,6 +59,7 @@ _IMAGINED = {"tactile_rgb": "imagined/rgb", "tactile_ff": "imagined/ff"}
 _SERIES = {
     "ee_pos": ("proprio/ee_pos", ["x (m)", "y (m)", "z (m)"]),
     "ee_quat": ("proprio/ee_quat", ["w", "x", "y", "z"]),
+    "ee_target_pos": ("proprio/ee_target_pos", ["x (m)", "y (m)", "z (m)"]),
     "gripper": ("proprio/gripper", ["opening (m)"]),
     "action": ("action", ["dx", "dy", "dz", "rx", "ry", "rz", "gripper"]),
 }

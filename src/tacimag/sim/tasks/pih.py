@@ -19,13 +19,13 @@ Expert (privileged state, reacts to contact): it approaches the hole with a
 peg lands on the rim) and descends until the physics reports peg-block contact.
 Then it slides the peg along the rim towards the hole, 1 mm a step, pressed
 lightly (its target held 0.2 mm below the TCP: ~4 N), until the peg is over the
-hole, and inserts. While it slides, the rim supports one side of the peg's
-bottom face: every frame of the correction shows on the pad which way the hole
-is. The expert of the earlier studies lifted 3 mm after the touch and moved
-across in the air, so that the direction showed in one frame only, the one of
-the touch (a linear probe on that frame: TacFF 17 deg, wrist camera 21 deg,
-``scripts/decision_probe.py``), and neither policy learnt it from 45
-demonstrations (vision 25%, ff_real 22%; ``docs/results.md``).
+hole, and inserts. While it slides, the rim keeps pushing on one side of the
+peg's bottom face, so the contact the pad feels lasts through the correction
+instead of one frame. The expert of the earlier studies lifted 3 mm after the
+touch and moved across in the air, so that the direction showed in one frame
+only, the one of the touch (a linear probe on that frame: TacFF 17 deg, wrist
+camera 21 deg, ``scripts/decision_probe.py``), and neither policy learnt it
+from 45 demonstrations (vision 25%, ff_real 22%; ``docs/results.md``).
 """
 
 from __future__ import annotations
