@@ -34,8 +34,10 @@ until both pads feel 2 N, lifts it and carries it over the shaft with a
 1.5-2.5 mm lateral error (more than the clearance) and an 11-16 deg error in
 tooth phase. It lowers until the physics reports gear-shaft contact (the bore
 is on the shaft's top), moves onto the shaft axis and lowers again until its
-teeth touch the fixed gear's teeth, lifts 1.5 mm, turns the gear (rotation
-about world z) into phase and lowers it onto the collar.
+teeth touch the fixed gear's teeth, turns the gear (rotation about world z)
+into phase and lowers it onto the collar. While it centres and while it turns
+it keeps the gear lightly pressed on what it touches (its target 0.2 mm below
+the TCP), so the contact lasts on the pads through each correction.
 """
 
 from __future__ import annotations
