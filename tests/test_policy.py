@@ -273,8 +273,8 @@ def test_a_config_saved_before_the_force_field_settings_loads_as_it_was_trained(
     del saved["force_field_pool"], saved["force_field_input"]  # files of the earlier studies
     old = PolicyConfig.from_dict(saved)
     assert (old.force_field_pool, old.force_field_input) == ("mean", "linear")
-    new = PolicyConfig.quick("ff_real")
-    assert (new.force_field_pool, new.force_field_input) == ("flatten", "asinh")
+    new = PolicyConfig.quick("ff_real", force_field_pool="flatten", force_field_input="asinh")
+    assert PolicyConfig.from_dict(new.to_dict()) == new  # a saved option loads as saved
     with pytest.raises(ValueError, match="force_field_pool"):
         PolicyConfig.quick("ff_real", force_field_pool="max").validate()
     with pytest.raises(ValueError, match="force_field_input"):

@@ -42,17 +42,19 @@ class PolicyConfig:
             Diffusion Policy; keeps where things are) or ``mean``.
         image_size: the camera image is resized to this (H, W) before the crop
             (None: the dataset's resolution). 64 x 64 costs ~half of 96 x 96.
-        force_field_pool: how the TacFF encoder ends: ``flatten`` (keeps where
-            on the pad the force is; the default) or ``mean`` (a global
-            average; the policies of the earlier studies). On ``pih`` the
-            direction of the correction lies in where the rim presses on the
-            pad (``policy.model.ForceFieldEncoder``).
-        force_field_input: what the TacFF encoder reads: ``asinh`` of the
-            standardised field (the default) or the standardised field itself
-            (``linear``; the earlier studies). Standardised by the dataset's
-            per-channel mean and std, a pressed taxel reaches hundreds of
-            standard deviations (pih: shear up to 330); asinh keeps sign and
+        force_field_pool: how the TacFF encoder ends: ``mean`` (a global
+            average; the default) or ``flatten`` (keeps where on the pad the
+            force is; ``policy.model.ForceFieldEncoder``).
+        force_field_input: what the TacFF encoder reads: the standardised field
+            (``linear``; the default) or its ``asinh``. Standardised by the
+            dataset's per-channel mean and std, a pressed taxel reaches hundreds
+            of standard deviations (pih: shear up to 330); asinh keeps sign and
             order and grows only logarithmically beyond 1.
+            Measured (docs/results.md, section 10): on ``pih`` neither option
+            helped (ff_real 7/60 with ``flatten`` against 13/60 with ``mean``;
+            10/60 with ``asinh`` against 13/60 without), and with both the
+            ``sorting`` demo's ff_real policy fell from 39/60 to 16/60 (placed
+            37%); so both stay options, off by default.
         crop: random-crop fraction for the camera (centre crop at inference).
         tactile_image_size: TacRGB is resized to this (H, W) before encoding.
         n_obs_steps, horizon, n_action_steps: see the module docstring.
@@ -84,8 +86,8 @@ class PolicyConfig:
     encoder: str = "small"
     pool: str = "spatial_softmax"
     image_size: tuple[int, int] | None = (64, 64)
-    force_field_pool: str = "flatten"
-    force_field_input: str = "asinh"
+    force_field_pool: str = "mean"
+    force_field_input: str = "linear"
     crop: float = 0.9
     tactile_image_size: tuple[int, int] = (60, 80)
     n_obs_steps: int = 2
@@ -187,6 +189,7 @@ class PolicyConfig:
         from tacimag.models.checkpoint import config_from_dict
 
         # saved before these fields existed: those policies read the standardised
-        # force field as it was and averaged it
+        # force field as it was and averaged it (today's defaults, spelt out so
+        # that changing a default never changes what an old file loads as)
         data = {"force_field_pool": "mean", "force_field_input": "linear", **data}
         return config_from_dict(cls, data, ("down_dims", "tactile_image_size", "image_size"))

@@ -66,14 +66,13 @@ class ForceFieldEncoder(nn.Module):
 
     Two convolutions, then ``pool``:
 
-    * ``flatten`` (quick and paper presets): every cell of the (64, 5, 7) map
-      feeds the projection, so the encoder keeps *where* on the pad the force
-      is: the field's centroid and gradient tell how a held part is tilted or
-      which edge of it meets a rim (``pih``'s correction direction).
-    * ``mean``: a global average, as in the earlier studies: nearly invariant to
-      where the force is, it keeps only what a texture or a total says
-      (``sorting``'s dimples and weight); policies saved without the field load
-      with it.
+    * ``mean`` (the default): a global average: nearly invariant to where the
+      force is, it keeps what a texture or a total says (``sorting``'s dimples
+      and weight).
+    * ``flatten``: every cell of the (64, 5, 7) map feeds the projection, so the
+      encoder keeps *where* on the pad the force is (the field's centroid and
+      gradient: how a held part is tilted, which edge meets a rim). It did not
+      help on ``pih`` (``PolicyConfig``'s docstring has the figures).
     """
 
     def __init__(self, out_dim: int = 64, pool: str = "flatten",
