@@ -104,6 +104,18 @@ def upright_rotation(quat_wxyz: np.ndarray, gain: float = 0.5) -> np.ndarray:
     return np.clip(gain * axis_angle / 0.05, -1.0, 1.0)
 
 
+def press_action(env: TacimagEnv, press_depth: float) -> float:
+    """The z part of an action that holds the gripper's target ``press_depth`` (m)
+    below the TCP: a light, steady press on whatever the part touches.
+
+    An action moves the target (the mocap body), which a blocked gripper's
+    target runs ahead of; aiming it at a fixed depth below the TCP keeps the
+    contact force from winding up while an expert corrects along a surface.
+    """
+    pressed_z = env.tcp_pos[2] - press_depth
+    return float(np.clip((pressed_z - env.data.mocap_pos[0][2]) / 0.01, -1.0, 1.0))
+
+
 def make_action(position, rotation, grip: float | None = None) -> np.ndarray:
     """An action (float32) from its position and rotation parts and, for tasks
     with a gripper, the finger command."""
@@ -279,8 +291,7 @@ class InsertionExpert(Expert):
         elif self.phase == "correct":
             goal = np.array([*mouth[:2], tip[2]])
             position = self._position_action(tip, goal, self.slide_step)
-            pressed_z = env.tcp_pos[2] - self.press_depth
-            position[2] = np.clip((pressed_z - env.data.mocap_pos[0][2]) / 0.01, -1.0, 1.0)
+            position[2] = press_action(env, self.press_depth)
             if lateral < self.axis_tolerance and abs(yaw_error) < self.yaw_tolerance:
                 self.phase = "insert"
         else:  # insert: push down, keep the tip on the axis

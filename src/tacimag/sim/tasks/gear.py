@@ -52,6 +52,7 @@ from tacimag.sim.tasks.base import (
     Task,
     make_action,
     move_towards,
+    press_action,
     quat_yaw,
     rotation_towards,
     set_free_pose,
@@ -433,8 +434,7 @@ class GearAssemblyExpert(Expert):
             # correct with the gear kept lightly pressed on what it touched (the
             # gripper's target held PRESS_DEPTH below the TCP), so that every
             # frame of the correction shows the contact on the pads
-            pressed_z = tcp[2] - PRESS_DEPTH
-            step[2] = np.clip((pressed_z - env.data.mocap_pos[0][2]) / 0.01, -1.0, 1.0)
+            step[2] = press_action(env, PRESS_DEPTH)
         rotation = rotation_towards(env.tcp_quat, yaw_quat(yaw_target), gain=1.0)
         return make_action(step, rotation, grip)
 

@@ -39,6 +39,7 @@ from tacimag.sim.tasks.base import (
     box_geom,
     make_action,
     move_towards,
+    press_action,
     start_holding,
     upright_rotation,
 )
@@ -186,13 +187,10 @@ class PegInHoleExpert(Expert):
             if self._touching() or bottom[2] < HOLE_DEPTH - 0.003:
                 self.phase = "correct"
         elif self.phase == "correct":
-            # slide towards the hole with the peg pressed lightly on the rim (the
-            # gripper's target held PRESS_DEPTH below the TCP), so that every
-            # observation until the peg drops in shows which side of the peg the
-            # rim supports, i.e. which way the hole is
+            # slide towards the hole with the peg pressed lightly on the rim, so
+            # that the contact lasts through the correction, not one frame
             lateral = move_towards(bottom[:2], hole[:2], SLIDE_STEP)
-            press = (tcp[2] - PRESS_DEPTH - env.data.mocap_pos[0][2]) / 0.01
-            step = np.array([*lateral, np.clip(press, -1.0, 1.0)])
+            step = np.array([*lateral, press_action(env, PRESS_DEPTH)])
             if np.linalg.norm(bottom[:2] - hole[:2]) < 0.0004:
                 self.phase = "insert"
         else:  # insert
