@@ -75,7 +75,7 @@ class ForceFieldEncoder(nn.Module):
       help on ``pih`` (``PolicyConfig``'s docstring has the figures).
     """
 
-    def __init__(self, out_dim: int = 64, pool: str = "flatten",
+    def __init__(self, out_dim: int = 64, pool: str = "mean",
                  field_shape: tuple[int, int] = (10, 14)):
         super().__init__()
         if pool not in ("flatten", "mean"):
