@@ -7,7 +7,8 @@ compared with the demonstrated a_t .. a_{t+7} (edge-padded at the episode's
 end, as in training). The yardstick is the *mean-action baseline*: the
 training episodes' mean action, predicted everywhere. A policy that has
 learned nothing from its observations scores about the baseline; the issue's
-bar for a policy that learned is a third of it.
+bar for a policy that learned is a third of it. A ``relative`` policy's
+commanded positions are compared as the moves between them (``chunk_to_deltas``).
 
 Errors are mean absolute differences in action units (the env's [-1, 1]), per
 action dimension and averaged over the dimensions that move (those whose
@@ -20,9 +21,10 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from tacimag.data.frames import load_frames
+from tacimag.data.frames import TARGET_KEY, load_frames
 from tacimag.data.sequences import SequenceSampler
 from tacimag.data.store import EpisodeStore
+from tacimag.policy.actions import chunk_to_deltas
 
 MIN_MOVING_RANGE = 0.1  # action units
 
@@ -48,7 +50,10 @@ def open_loop_error(policy, store: EpisodeStore, episodes: list[int],
     for start in range(0, len(anchors), 64):
         batch = sampler.sample(anchors[start:start + 64])
         obs = {k: torch.from_numpy(np.ascontiguousarray(batch[k])) for k in keys}
-        predicted = policy.predict_actions(obs, generator=generator).numpy()[:, :executed]
+        predicted = policy.predict_actions(obs, generator=generator).numpy()
+        if policy.config.position_actions == "relative":
+            predicted = chunk_to_deltas(predicted, batch[TARGET_KEY][:, -1])
+        predicted = predicted[:, :executed]
         demonstrated = batch["action"][:, :executed]
         errors.append(np.abs(predicted - demonstrated).reshape(-1, demonstrated.shape[-1]))
         base_errors.append(np.abs(mean_action - demonstrated).reshape(-1, demonstrated.shape[-1]))

@@ -55,6 +55,11 @@ class PolicyConfig:
             10/60 with ``asinh`` against 13/60 without), and with both the
             ``sorting`` demo's ff_real policy fell from 39/60 to 16/60 (placed
             37%); so both stay options, off by default.
+        position_actions: what the policy predicts for the action's x, y, z:
+            ``delta`` (the env's action: a move of the commanded position) or
+            ``relative`` (the commanded positions of the horizon, relative to
+            the TCP at the query; ``policy.actions``). ``relative`` needs
+            ``ee_target_pos`` in the data.
         crop: random-crop fraction for the camera (centre crop at inference).
         tactile_image_size: TacRGB is resized to this (H, W) before encoding.
         n_obs_steps, horizon, n_action_steps: see the module docstring.
@@ -88,6 +93,7 @@ class PolicyConfig:
     image_size: tuple[int, int] | None = (64, 64)
     force_field_pool: str = "mean"
     force_field_input: str = "linear"
+    position_actions: str = "delta"
     crop: float = 0.9
     tactile_image_size: tuple[int, int] = (60, 80)
     n_obs_steps: int = 2
@@ -178,6 +184,9 @@ class PolicyConfig:
         if self.force_field_pool not in ("flatten", "mean"):
             raise ValueError(f"force_field_pool must be 'flatten' or 'mean', "
                              f"got {self.force_field_pool!r}")
+        if self.position_actions not in ("delta", "relative"):
+            raise ValueError(f"position_actions must be 'delta' or 'relative', "
+                             f"got {self.position_actions!r}")
         if self.mixed_precision not in ("no", "bf16"):
             raise ValueError("mixed_precision must be 'no' or 'bf16'")
 
@@ -191,5 +200,6 @@ class PolicyConfig:
         # saved before these fields existed: those policies read the standardised
         # force field as it was and averaged it (today's defaults, spelt out so
         # that changing a default never changes what an old file loads as)
-        data = {"force_field_pool": "mean", "force_field_input": "linear", **data}
+        data = {"force_field_pool": "mean", "force_field_input": "linear",
+                "position_actions": "delta", **data}
         return config_from_dict(cls, data, ("down_dims", "tactile_image_size", "image_size"))

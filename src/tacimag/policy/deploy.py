@@ -8,7 +8,8 @@
 Action chunking: with an empty queue the runner stacks the last ``n_obs_steps``
 observations (the first one repeated at the start of an episode), predicts
 ``horizon`` actions starting at the current step and queues the first
-``n_action_steps``; each ``act`` pops one.
+``n_action_steps``; each ``act`` pops one (a ``relative`` policy's commanded
+position becomes the env's move from the target observed at that step).
 
 Several runners may share one policy (the policy server keeps one runner per
 client session): each has its own history, queue and generator, and
@@ -25,6 +26,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from tacimag.data.frames import TARGET_KEY
+from tacimag.policy.actions import env_action
 from tacimag.policy.model import DiffusionPolicy
 from tacimag.policy.pretrained import load_policy
 from tacimag.policy.tactile import strip_tactile
@@ -68,7 +71,8 @@ class PolicyRunner:
             self.history.append(step)
 
     def predict_chunk(self) -> np.ndarray:
-        """(horizon, A) actions from the current history (no queueing)."""
+        """(horizon, A) actions from the current history (no queueing), as
+        ``DiffusionPolicy.predict_actions`` gives them."""
         batch = {k: torch.as_tensor(np.stack([h[k] for h in self.history]))[None]
                  for k in self.keys}
         actions, tactile = self.policy.predict_actions(batch, generator=self.generator,
@@ -83,4 +87,8 @@ class PolicyRunner:
             with self.model_lock:
                 chunk = self.predict_chunk()
             self.queue.extend(chunk[: self.policy.config.n_action_steps])
-        return np.clip(self.queue.popleft(), -1.0, 1.0)
+        action = self.queue.popleft()
+        if self.policy.config.position_actions == "relative":
+            # a commanded position: the env's delta from the target observed now
+            action = env_action(action, obs[TARGET_KEY])
+        return np.clip(action, -1.0, 1.0)

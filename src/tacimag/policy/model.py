@@ -31,6 +31,7 @@ from torch import nn
 
 from tacimag.models.encoders import crop_images, make_image_encoder, uint8_to_unit
 from tacimag.models.unet1d import ConditionalUNet1D
+from tacimag.policy.actions import MIN_RELATIVE_RANGE, TCP_KEY
 from tacimag.policy.config import PolicyConfig
 from tacimag.policy.tactile import TactileSource, strip_tactile
 
@@ -200,7 +201,10 @@ class DiffusionPolicy(nn.Module):
         """batch: observation keys (B, T_obs, ...) and ``action`` (B, horizon, A)."""
         cond = self.encode(batch, train=True, generator=generator)
         device = cond.device
-        actions = _minmax(batch["action"].to(device).float(), self.action_min, self.action_max)
+        actions = batch["action"].to(device).float()
+        if self.config.position_actions == "relative":
+            actions = self._relative(actions, batch, sign=-1.0)
+        actions = _minmax(actions, self.action_min, self.action_max)
         noise = torch.randn(actions.shape, generator=generator).to(device)
         steps = torch.randint(0, self.config.num_train_timesteps, (len(actions),),
                               generator=generator).to(device)
@@ -208,11 +212,18 @@ class DiffusionPolicy(nn.Module):
         target = noise if self.config.prediction_type == "epsilon" else actions
         return F.mse_loss(self.unet(noisy, steps, cond).float(), target)
 
+    def _relative(self, actions: torch.Tensor, obs: dict, sign: float) -> torch.Tensor:
+        """(B, H, A) actions with x, y, z moved by ``sign`` x the TCP (B, 3) of the last
+        observation step: commanded positions <-> relative to the TCP (policy.actions)."""
+        tcp = obs[TCP_KEY][:, -1].to(actions.device).float()
+        return torch.cat([actions[..., :3] + sign * tcp[:, None], actions[..., 3:]], dim=-1)
+
     # ------------------------------------------------------------ inference
     @torch.no_grad()
     def predict_actions(self, obs: dict, generator: torch.Generator | None = None,
                         num_steps: int | None = None, return_tactile: bool = False):
-        """obs (B, T_obs, ...) -> the whole predicted sequence (B, horizon, A), env units.
+        """obs (B, T_obs, ...) -> the whole predicted sequence (B, horizon, A), env units
+        (with ``position_actions="relative"``, x, y, z are commanded positions in m).
 
         With ``return_tactile`` also the tactile input the policy saw (or None).
         """
@@ -223,7 +234,10 @@ class DiffusionPolicy(nn.Module):
         for k in self.sampler.timesteps:
             x = self.sampler.step(self.unet(x, k, cond), k, x).prev_sample
         span = self.action_max - self.action_min
-        actions = ((x + 1.0) / 2.0 * span + self.action_min).cpu()
+        actions = (x + 1.0) / 2.0 * span + self.action_min
+        if self.config.position_actions == "relative":
+            actions = self._relative(actions, obs, sign=1.0)
+        actions = actions.cpu()
         if tactile is not None:
             tactile = tactile.cpu()
         return (actions, tactile) if return_tactile else actions
@@ -247,11 +261,20 @@ def widened_range(low: np.ndarray, high: np.ndarray, min_range: np.ndarray | flo
 
 def fit_policy_spec(task: str, camera_key: str, state_keys: tuple[str, ...],
                     frames: dict[str, np.ndarray], modality: str | None,
-                    tactile: np.ndarray | None) -> PolicySpec:
-    """Normalisation statistics from the training frames."""
+                    tactile: np.ndarray | None, actions: np.ndarray | None = None,
+                    relative_positions: bool = False) -> PolicySpec:
+    """Normalisation statistics from the training frames.
+
+    ``actions`` (M, A): the values the policy learns to predict, where they are not
+    the frames' ``action`` (relative commanded positions: every (query, horizon
+    step) pair); with ``relative_positions`` their x, y, z are metres.
+    """
     state = np.concatenate([frames[k].reshape(len(frames[k]), -1) for k in state_keys], 1)
-    actions = frames["action"]
-    a_min, a_max = widened_range(actions.min(axis=0), actions.max(axis=0), MIN_ACTION_RANGE)
+    actions = frames["action"] if actions is None else actions
+    action_floor = np.full(actions.shape[1], MIN_ACTION_RANGE)
+    if relative_positions:
+        action_floor[:3] = MIN_RELATIVE_RANGE
+    a_min, a_max = widened_range(actions.min(axis=0), actions.max(axis=0), action_floor)
     state_floor = np.concatenate([
         np.full(frames[k].reshape(len(frames[k]), -1).shape[1], MIN_STATE_RANGE.get(k, 1e-6))
         for k in state_keys])

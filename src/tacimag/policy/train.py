@@ -14,13 +14,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from tacimag.data.frames import load_frames, split_episodes, state_keys
+from tacimag.data.frames import TARGET_KEY, load_frames, split_episodes, state_keys
 from tacimag.data.sequences import SequenceSampler
 from tacimag.data.store import DatasetError, EpisodeStore
 from tacimag.imagination.config import DATASET_KEY
 from tacimag.imagination.pretrained import check_model_folder
 from tacimag.models.checkpoint import CheckpointError, write_tensors
 from tacimag.models.training import TrainSettings, check_run_folder, run_training
+from tacimag.policy.actions import TCP_KEY, commanded_positions
 from tacimag.policy.config import PolicyConfig
 from tacimag.policy.model import DiffusionPolicy, fit_policy_spec, resize_camera
 from tacimag.policy.pretrained import file_sha256, make_tactile_source, save_policy
@@ -81,9 +82,26 @@ def train_policy(data: str, out: str, config: PolicyConfig, imagination: str | N
     if config.source == "imagined":
         obs_keys += [k for k in source.model.required_keys if k not in obs_keys]
 
+    relative = config.position_actions == "relative"
+    if relative and TARGET_KEY not in keys_state:
+        raise DatasetError(data, f"has no {TARGET_KEY!r} (the commanded position), which "
+                                 "position_actions='relative' learns from")
+
     train_ids, val_ids = split_episodes(len(store), config.val_fraction, config.seed)
     all_ids = list(range(len(store)))
     frames = load_frames(store, [*obs_keys, "action"], all_ids)
+    episode_ends = np.cumsum([np.sum(frames["episode"] == i) for i in all_ids])
+    label_values = None
+    if relative:
+        # the sampler hands out commanded positions; the policy subtracts the TCP of
+        # each query, so the statistics are those of every (query, step) pair
+        frames["action"] = commanded_positions(frames)
+        labels = SequenceSampler({k: frames[k] for k in (TCP_KEY, "action")}, episode_ends,
+                                 [TCP_KEY], n_obs=config.n_obs_steps, horizon=config.horizon,
+                                 episodes=train_ids)
+        pairs = labels.sample(np.arange(len(labels)))
+        pairs["action"][..., :3] -= pairs[TCP_KEY][:, -1:, :3]
+        label_values = pairs["action"].reshape(-1, pairs["action"].shape[-1])
     train_rows = np.isin(frames["episode"], train_ids)
     fit_frames = {k: v[train_rows] for k, v in frames.items()}
     data_arrays = {k: frames[k] for k in [*obs_keys, "action"]}
@@ -110,14 +128,14 @@ def train_policy(data: str, out: str, config: PolicyConfig, imagination: str | N
             tactile_values = source({k: v[:, None] for k, v in sample.items()},
                                     torch.Generator().manual_seed(config.seed))[:, 0].numpy()
     spec = fit_policy_spec(store.attrs.get("task", "unknown"), camera, keys_state, fit_frames,
-                           config.modality, tactile_values)
+                           config.modality, tactile_values, actions=label_values,
+                           relative_positions=relative)
     torch.manual_seed(config.seed)  # the initial weights: the same seed, the same run
     policy = DiffusionPolicy(config, spec, training_source)
 
     if config.image_size and tuple(data_arrays[camera].shape[1:3]) != tuple(config.image_size):
         # once, not in every batch: ~15-20% of a vision step at batch 64 (BENCHMARKS.md)
         data_arrays[camera] = _resized(data_arrays[camera], config.image_size)
-    episode_ends = np.cumsum([len(store.episode(i, keys=["action"])["action"]) for i in all_ids])
     train_sampler = SequenceSampler(data_arrays, episode_ends, obs_keys, n_obs=config.n_obs_steps,
                                     horizon=config.horizon, episodes=train_ids)
     val_sampler = (SequenceSampler(data_arrays, episode_ends, obs_keys, n_obs=config.n_obs_steps,

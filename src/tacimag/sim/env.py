@@ -44,6 +44,23 @@ WORKSPACE_LOW = np.array([-0.3, -0.3, 0.0])
 WORKSPACE_HIGH = np.array([0.3, 0.3, 0.35])
 
 
+def commanded_position(target: np.ndarray, tcp: np.ndarray, delta: np.ndarray) -> np.ndarray:
+    """The controller's next target (..., 3) m, as ``step`` moves it: the current
+    ``target`` (..., 3) m plus ``delta`` (..., 3) position actions (units of
+    ``POSITION_SCALE``), held within ``MAX_TARGET_LEAD`` of the ``tcp`` (..., 3) m
+    and inside the workspace.
+
+    Recorded episodes hold ``ee_target_pos`` and ``ee_pos`` before each action,
+    so a learner can recompute the position every action commanded from them.
+    """
+    target, tcp = np.asarray(target, dtype=np.float64), np.asarray(tcp, dtype=np.float64)
+    moved = target + POSITION_SCALE * np.asarray(delta, dtype=np.float64)
+    lead = moved - tcp
+    dist = np.linalg.norm(lead, axis=-1, keepdims=True)
+    capped = tcp + lead * (MAX_TARGET_LEAD / np.maximum(dist, 1e-12))
+    return np.clip(np.where(dist > MAX_TARGET_LEAD, capped, moved), WORKSPACE_LOW, WORKSPACE_HIGH)
+
+
 class _TactileSensor:
     """One sensorised finger: its gel geom, depth camera and sensor frame."""
 
@@ -191,13 +208,7 @@ class TacimagEnv(gym.Env):
 
     def _apply_action(self, a: np.ndarray) -> None:
         d = self.data
-        tcp = d.site_xpos[self._tcp_site]
-        target = d.mocap_pos[0] + POSITION_SCALE * a[:3]
-        lead = target - tcp
-        dist = float(np.linalg.norm(lead))
-        if dist > MAX_TARGET_LEAD:
-            target = tcp + lead * (MAX_TARGET_LEAD / dist)
-        d.mocap_pos[0] = np.clip(target, WORKSPACE_LOW, WORKSPACE_HIGH)
+        d.mocap_pos[0] = commanded_position(d.mocap_pos[0], d.site_xpos[self._tcp_site], a[:3])
         rotation = ROTATION_SCALE * a[3:6]
         angle = float(np.linalg.norm(rotation))
         if angle > 0.0:
