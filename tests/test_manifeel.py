@@ -153,7 +153,9 @@ def test_stage_1_and_stage_2_train_on_an_imported_store(imported, tmp_path, caps
         model = train_imagination(str(imported), str(tmp_path / modality),
                                   ImaginationConfig.quick(modality, **tiny), progress=False)
         assert (Path(model) / "model.safetensors").is_file()
-    config = PolicyConfig.quick("ff_real", down_dims=(16, 32), horizon=8, steps=2, batch_size=2,
+    # imported: no commanded position, so the policy learns the recorded moves
+    config = PolicyConfig.quick("ff_real", position_actions="delta", down_dims=(16, 32),
+                                horizon=8, steps=2, batch_size=2,
                                 val_every=2, checkpoint_every=2, warmup_steps=1,
                                 tactile_image_size=(24, 32))
     run = train_policy(str(imported), str(tmp_path / "policy"), config, progress=False)

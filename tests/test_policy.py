@@ -177,7 +177,7 @@ def test_action_chunking_executes_the_first_8_of_16_from_the_current_step(runs):
     obs, _ = env.reset(seed=0)
     executed = []
     for _ in range(17):
-        executed.append(runner.act(obs)[0])
+        executed.append(runner.act(obs)[3])  # a rotation: passed on as predicted
         obs, *_ = env.step(np.zeros(6))
     # queries at steps 0, 8, 16; each executes predicted actions 0..7 in order
     assert len(calls) == 3

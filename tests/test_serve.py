@@ -111,7 +111,8 @@ def random_obs(rng: np.random.Generator) -> dict:
     return {"rgb_wrist": rng.integers(0, 256, (*CAMERA, 3), dtype=np.uint8),
             "ee_pos": rng.uniform(-0.1, 0.1, 3).astype(np.float32),
             "ee_quat": np.array([1, 0, 0, 0], np.float32) + rng.normal(0, 0.01, 4).astype(
-                np.float32)}
+                np.float32),
+            "ee_target_pos": rng.uniform(-0.1, 0.1, 3).astype(np.float32)}
 
 
 # ------------------------------------------------------------------ wire format
@@ -138,7 +139,11 @@ def test_arrays_round_trip_and_only_plain_numeric_dtypes_travel():
 def test_the_contract_lists_what_each_configuration_reads(runs):
     imagined = load_policy(runs["ff_imag"])
     spec = observation_spec(imagined)
-    assert sorted(spec) == ["ee_pos", "ee_quat", "rgb_wrist"]  # no tactile key for *_imag
+    # no tactile key for *_imag; the commanded position, which a relative policy's
+    # predicted positions are turned into moves from
+    assert sorted(spec) == ["ee_pos", "ee_quat", "ee_target_pos", "rgb_wrist"]
+    assert "ee_target_pos" not in observation_spec(tiny_policy("vision",
+                                                               position_actions="delta"))
     assert spec["rgb_wrist"].shape == (96, 96, 3) and spec["rgb_wrist"].dtype == "uint8"
     assert spec["ee_quat"].shape == (4,) and spec["ee_quat"].dtype == "float32"
     real = observation_spec(tiny_policy("ff_real"))

@@ -56,10 +56,13 @@ class PolicyConfig:
             ``sorting`` demo's ff_real policy fell from 39/60 to 16/60 (placed
             37%); so both stay options, off by default.
         position_actions: what the policy predicts for the action's x, y, z:
-            ``delta`` (the env's action: a move of the commanded position) or
-            ``relative`` (the commanded positions of the horizon, relative to
-            the TCP at the query; ``policy.actions``). ``relative`` needs
-            ``ee_target_pos`` in the data.
+            ``relative`` (the default: the commanded positions of the horizon,
+            relative to the TCP at the query; ``policy.actions``) or ``delta``
+            (the env's action as recorded: a move of the commanded position).
+            ``relative`` needs ``ee_target_pos`` in the data (every simulator
+            store has it; imported datasets train with ``delta``). Measured on
+            ``pih`` (docs/results.md, section 12): vision 27/60 -> 38/60,
+            ff_real 26/60 -> 41/60.
         crop: random-crop fraction for the camera (centre crop at inference).
         tactile_image_size: TacRGB is resized to this (H, W) before encoding.
         n_obs_steps, horizon, n_action_steps: see the module docstring.
@@ -93,7 +96,7 @@ class PolicyConfig:
     image_size: tuple[int, int] | None = (64, 64)
     force_field_pool: str = "mean"
     force_field_input: str = "linear"
-    position_actions: str = "delta"
+    position_actions: str = "relative"
     crop: float = 0.9
     tactile_image_size: tuple[int, int] = (60, 80)
     n_obs_steps: int = 2

@@ -27,7 +27,7 @@ import numpy as np
 import torch
 
 from tacimag.data.frames import TARGET_KEY
-from tacimag.policy.actions import env_action
+from tacimag.policy.actions import chunk_to_deltas, env_action
 from tacimag.policy.model import DiffusionPolicy
 from tacimag.policy.pretrained import load_policy
 from tacimag.policy.tactile import strip_tactile
@@ -54,6 +54,7 @@ class PolicyRunner:
         self.queue: deque = deque()
         self.generator = torch.Generator().manual_seed(self.seed)
         self.last_tactile = None  # what the policy saw at its last query (for videos)
+        self.last_position = None  # a relative policy's last commanded position (m)
 
     def _observe(self, obs: dict) -> None:
         obs = strip_tactile(obs, self.policy.tactile.reads)
@@ -90,5 +91,15 @@ class PolicyRunner:
         action = self.queue.popleft()
         if self.policy.config.position_actions == "relative":
             # a commanded position: the env's delta from the target observed now
+            self.last_position = action[:3]
             action = env_action(action, obs[TARGET_KEY])
         return np.clip(action, -1.0, 1.0)
+
+    def queued_actions(self) -> np.ndarray:
+        """(k, A) env actions still queued after the last ``act`` (a relative policy's
+        positions as moves, each from the one before it, the first from the position
+        the last ``act`` commanded: what runs if the controller keeps up)."""
+        rest = np.asarray(list(self.queue), np.float32).reshape(-1, self.policy.spec.action_dim)
+        if self.policy.config.position_actions == "relative" and len(rest):
+            rest = chunk_to_deltas(rest[None], self.last_position[None])[0]
+        return np.clip(rest, -1.0, 1.0)

@@ -29,6 +29,7 @@ import torch.nn.functional as F
 from diffusers import DDIMScheduler, DDPMScheduler
 from torch import nn
 
+from tacimag.data.frames import TARGET_KEY
 from tacimag.models.encoders import crop_images, make_image_encoder, uint8_to_unit
 from tacimag.models.unet1d import ConditionalUNet1D
 from tacimag.policy.actions import MIN_RELATIVE_RANGE, TCP_KEY
@@ -156,8 +157,13 @@ class DiffusionPolicy(nn.Module):
 
     @property
     def observation_keys(self) -> tuple[str, ...]:
-        """Keys the policy reads from an observation (the source's tactile key included)."""
-        return (self.spec.camera_key, *self.spec.state_keys, *self.tactile.reads)
+        """Keys the policy reads from an observation (the source's tactile key included;
+        with relative position actions the commanded position, which the runner turns
+        predicted positions into moves from)."""
+        keys = (self.spec.camera_key, *self.spec.state_keys, *self.tactile.reads)
+        if self.config.position_actions == "relative" and TARGET_KEY not in keys:
+            keys += (TARGET_KEY,)
+        return keys
 
     # ------------------------------------------------------------ encoding
     def encode(self, obs: dict, train: bool, generator: torch.Generator | None = None,

@@ -94,6 +94,10 @@ def observation_spec(policy: DiffusionPolicy) -> dict[str, ArraySpec]:
                                  "newtons [normal, shear_x, shear_y], sensor frame")
         else:
             out[key] = ArraySpec(tuple(spec.tactile_shape), "uint8", "TacRGB, 0-255")
+    for key in policy.observation_keys:
+        if key not in out and key in STATE_CONTRACT:  # the commanded position a relative
+            shape, unit = STATE_CONTRACT[key]          # policy's runner reads
+            out[key] = ArraySpec(shape, "float32", unit)
     if tuple(out) != tuple(policy.observation_keys):
         raise ValueError(f"contract keys {list(out)} differ from the policy's "
                          f"{list(policy.observation_keys)}")
@@ -211,8 +215,7 @@ class PolicyServer:
                                         (TACTILE_PREFIX,))
                 queried = not session.queue
                 action = session.act(obs)
-                rest = np.clip(np.asarray(list(session.queue), np.float32).reshape(
-                    -1, action.shape[-1]), -1.0, 1.0)
+                rest = session.queued_actions()
                 reply = {"action": action.astype(np.float32), "queried": queried,
                          "chunk": np.concatenate([action[None].astype(np.float32), rest])}
         except ProtocolError as exc:

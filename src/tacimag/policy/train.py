@@ -85,7 +85,8 @@ def train_policy(data: str, out: str, config: PolicyConfig, imagination: str | N
     relative = config.position_actions == "relative"
     if relative and TARGET_KEY not in keys_state:
         raise DatasetError(data, f"has no {TARGET_KEY!r} (the commanded position), which "
-                                 "position_actions='relative' learns from")
+                                 "position_actions='relative' learns from; train it with "
+                                 "--position-actions delta")
 
     train_ids, val_ids = split_episodes(len(store), config.val_fraction, config.seed)
     all_ids = list(range(len(store)))
