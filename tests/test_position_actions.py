@@ -3,6 +3,7 @@
 
 import numpy as np
 import pytest
+import torch
 
 from tacimag.data.collect import collect
 from tacimag.data.frames import TARGET_KEY, load_frames
@@ -105,3 +106,61 @@ def test_position_actions_are_validated_and_old_configs_load_as_delta():
     saved = PolicyConfig.quick("vision").to_dict()
     del saved["position_actions"]
     assert PolicyConfig.from_dict(saved).position_actions == "delta"
+
+
+def test_quaternion_helpers_invert_each_other():
+    import torch
+
+    from tacimag.policy.actions import quat_multiply, quat_to_rotvec, rotvec_to_quat
+
+    r = torch.tensor([[0.3, -0.2, 1.1], [0.0, 0.0, 0.0], [1e-9, 0.0, 2.5]], dtype=torch.float64)
+    np.testing.assert_allclose(quat_to_rotvec(rotvec_to_quat(r)), r, atol=1e-9)
+    q = rotvec_to_quat(r)
+    np.testing.assert_allclose(q.norm(dim=-1), 1.0, atol=1e-12)
+    # two turns about z add up
+    z = rotvec_to_quat(torch.tensor([[0.0, 0.0, 0.4]], dtype=torch.float64))
+    np.testing.assert_allclose(quat_to_rotvec(quat_multiply(z, z)), [[0, 0, 0.8]], atol=1e-12)
+
+
+def test_commanded_orientations_are_what_the_steps_did_to_the_target():
+    from tacimag.policy.actions import commanded_rotations, quat_to_rotvec
+
+    env = make("usb", render_cameras=False)
+    obs, _ = env.reset(seed=2)
+    rng = np.random.default_rng(1)
+    frames = {"action": [], "ee_quat": [], "t": []}
+    targets = []
+    for t in range(12):
+        action = np.concatenate([np.zeros(3), rng.uniform(-1, 1, 3)])  # usb: no gripper
+        frames["action"].append(action), frames["ee_quat"].append(obs["ee_quat"])
+        frames["t"].append(t)
+        obs, *_ = env.step(action)
+        targets.append(env.data.mocap_quat[0].copy())
+    env.close()
+    frames = {k: np.asarray(v) for k, v in frames.items()}
+    expected = quat_to_rotvec(torch.as_tensor(np.asarray(targets))).numpy()
+    np.testing.assert_allclose(commanded_rotations(frames), expected, atol=1e-5)
+
+
+def test_a_policy_with_relative_rotations_turns_by_the_predicted_orientation(store, tmp_path):
+    from tacimag.policy.actions import QUAT_KEY, rotation_action
+
+    config = PolicyConfig.quick("vision", rotation_actions="relative", down_dims=(16, 32),
+                                steps=3, batch_size=4, val_every=3, checkpoint_every=3,
+                                warmup_steps=1)
+    policy = load_policy(train_policy(store, str(tmp_path / "turn"), config, progress=False))
+    span = np.subtract(policy.spec.action_max, policy.spec.action_min)[3:6]
+    assert np.all(span >= 0.1 - 1e-9) and np.all(span < 2 * np.pi)  # radians
+    env = make("pih")
+    obs, _ = env.reset(seed=5)
+    probe = PolicyRunner(policy, seed=0)
+    probe._observe(obs)
+    chunk = probe.predict_chunk()  # x, y, z commanded positions; rotations orientations
+    runner = PolicyRunner(policy, seed=0)
+    action = runner.act(obs)
+    turn = np.clip(rotation_action(chunk[0, 3:6], obs[QUAT_KEY]), -1, 1)
+    np.testing.assert_allclose(action[3:6], turn, atol=1e-5)
+    # the runner's target orientation follows the turn it sent, as the env's does
+    env.step(action)
+    np.testing.assert_allclose(runner.commanded_quat, env.data.mocap_quat[0], atol=1e-6)
+    env.close()

@@ -407,7 +407,8 @@ def cmd_train_policy(args) -> int:
     overrides = {k: v for k, v in (("steps", args.steps), ("seed", args.seed),
                                    ("batch_size", args.batch_size), ("camera", args.camera),
                                    ("checkpoint_every", args.checkpoint_every),
-                                   ("position_actions", args.position_actions))
+                                   ("position_actions", args.position_actions),
+                                   ("rotation_actions", args.rotation_actions))
                  if v is not None}
     if args.checkpoint_every is not None:
         overrides["val_every"] = args.checkpoint_every
@@ -602,6 +603,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--position-actions", choices=["delta", "relative"],
                    help="predict the env's position moves (delta) or the commanded positions "
                         "relative to the TCP (relative; needs ee_target_pos in the data)")
+    p.add_argument("--rotation-actions", choices=["delta", "relative"],
+                   help="predict the env's turns (delta) or the commanded orientations "
+                        "relative to the TCP's (relative)")
     p.set_defaults(func=cmd_train_policy)
 
     p = sub.add_parser("evaluate", help="closed-loop rollouts of a policy run's last checkpoints")

@@ -24,7 +24,7 @@ import torch
 from tacimag.data.frames import TARGET_KEY, load_frames
 from tacimag.data.sequences import SequenceSampler
 from tacimag.data.store import EpisodeStore
-from tacimag.policy.actions import chunk_to_deltas
+from tacimag.policy.actions import QUAT_KEY, chunk_to_deltas
 
 MIN_MOVING_RANGE = 0.1  # action units
 
@@ -51,8 +51,12 @@ def open_loop_error(policy, store: EpisodeStore, episodes: list[int],
         batch = sampler.sample(anchors[start:start + 64])
         obs = {k: torch.from_numpy(np.ascontiguousarray(batch[k])) for k in keys}
         predicted = policy.predict_actions(obs, generator=generator).numpy()
-        if policy.config.position_actions == "relative":
-            predicted = chunk_to_deltas(predicted, batch[TARGET_KEY][:, -1])
+        relative = policy.config.position_actions == "relative"
+        turning = policy.config.rotation_actions == "relative"
+        if relative or turning:
+            # the rotation's start: the observed orientation (the target's is not observed)
+            predicted = chunk_to_deltas(predicted, batch[TARGET_KEY][:, -1] if relative else None,
+                                        batch[QUAT_KEY][:, -1] if turning else None)
         predicted = predicted[:, :executed]
         demonstrated = batch["action"][:, :executed]
         errors.append(np.abs(predicted - demonstrated).reshape(-1, demonstrated.shape[-1]))

@@ -20,20 +20,29 @@ the TCP observed at the query::
 An error in one chunk no longer accumulates: every query starts again from
 what the robot's proprioception shows, and the runner turns each predicted
 position into the env's delta from the target it observes at that step
-(``env_action``). Rotation and gripper dimensions are unchanged (the rotation
-stays a delta: the tasks turn little and the quaternion is observed).
+(``env_action``). The gripper command is unchanged.
+
+The rotation is a velocity command as well (``ROTATION_SCALE`` rad per unit,
+world frame). ``PolicyConfig.rotation_actions="relative"`` learns, likewise,
+the commanded orientations of the horizon as rotation vectors relative to
+the TCP's observed orientation at the query. The commanded orientation is not
+observed; it is recomputed from an episode's first ``ee_quat`` (``reset``
+settles the target onto the TCP) and its actions, and the runner keeps it
+from the actions it sent. ``delta`` (the default) keeps the env's rotation.
 """
 
 from __future__ import annotations
 
 import numpy as np
+import torch
 
 from tacimag.data.frames import TARGET_KEY
-from tacimag.sim.env import POSITION_SCALE, commanded_position
+from tacimag.sim.env import POSITION_SCALE, ROTATION_SCALE, commanded_position
 
-POSITION_ACTIONS = ("delta", "relative")
 TCP_KEY = "ee_pos"
+QUAT_KEY = "ee_quat"
 MIN_RELATIVE_RANGE = 0.01  # m: narrowest range a relative position dimension is stretched from
+MIN_RELATIVE_TURN = 0.1  # rad: the same for a relative rotation dimension
 
 
 def commanded_positions(frames: dict[str, np.ndarray]) -> np.ndarray:
@@ -54,12 +63,99 @@ def env_action(predicted: np.ndarray, target: np.ndarray) -> np.ndarray:
     return action
 
 
-def chunk_to_deltas(chunk: np.ndarray, target: np.ndarray) -> np.ndarray:
-    """(B, H, A) predicted actions with commanded positions and the target (B, 3) m at
-    the query -> (B, H, A) env actions, each position a delta from the one before
-    (what the rollout executes while the controller keeps its target)."""
+def chunk_to_deltas(chunk: np.ndarray, target: np.ndarray | None,
+                    quat: np.ndarray | None = None) -> np.ndarray:
+    """(B, H, A) predicted actions and the target at the query -> (B, H, A) env actions,
+    each a move from the step before (what the rollout executes while the controller
+    keeps up). ``target`` (B, 3) m: x, y, z are commanded positions (None: they are
+    moves already); ``quat`` (B, 4): the rotation dimensions are orientations."""
     chunk = np.array(chunk, dtype=np.float32)
-    positions = chunk[..., :3]
-    previous = np.concatenate([np.asarray(target, np.float32)[:, None], positions[:, :-1]], 1)
-    chunk[..., :3] = (positions - previous) / POSITION_SCALE
+    if target is not None:
+        positions = chunk[..., :3]
+        previous = np.concatenate([np.asarray(target, np.float32)[:, None], positions[:, :-1]], 1)
+        chunk[..., :3] = (positions - previous) / POSITION_SCALE
+    if quat is not None:
+        turns = rotvec_to_quat(torch.as_tensor(chunk[..., 3:6], dtype=torch.float64))
+        start = torch.as_tensor(np.asarray(quat), dtype=torch.float64)[:, None]
+        previous = torch.cat([start / start.norm(dim=-1, keepdim=True), turns[:, :-1]], 1)
+        delta = quat_to_rotvec(quat_multiply(turns, quat_conjugate(previous)))
+        chunk[..., 3:6] = (delta / ROTATION_SCALE).numpy()
     return chunk
+
+
+# ------------------------------------------------------------ rotations
+# quaternions (w, x, y, z) and rotation vectors (axis * angle, rad), batched over
+# leading dimensions; torch, so that the policy converts on any device
+def quat_multiply(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """(..., 4) x (..., 4) -> (..., 4): the rotation b, then a."""
+    aw, ax, ay, az = a.unbind(-1)
+    bw, bx, by, bz = b.unbind(-1)
+    return torch.stack([aw * bw - ax * bx - ay * by - az * bz,
+                        aw * bx + ax * bw + ay * bz - az * by,
+                        aw * by - ax * bz + ay * bw + az * bx,
+                        aw * bz + ax * by - ay * bx + az * bw], dim=-1)
+
+
+def quat_conjugate(q: torch.Tensor) -> torch.Tensor:
+    return q * torch.tensor([1.0, -1.0, -1.0, -1.0], dtype=q.dtype, device=q.device)
+
+
+def rotvec_to_quat(r: torch.Tensor) -> torch.Tensor:
+    """(..., 3) rad -> (..., 4) unit quaternion."""
+    angle = r.norm(dim=-1, keepdim=True)
+    half = angle / 2
+    # sin(angle / 2) / angle, by its series near 0
+    scale = torch.where(angle > 1e-8, torch.sin(half) / angle.clamp_min(1e-8),
+                        0.5 - angle**2 / 48)
+    return torch.cat([torch.cos(half), r * scale], dim=-1)
+
+
+def quat_to_rotvec(q: torch.Tensor) -> torch.Tensor:
+    """(..., 4) -> (..., 3) rad, the angle in [0, pi] (q and -q give the same)."""
+    q = q / q.norm(dim=-1, keepdim=True)
+    q = torch.where(q[..., :1] < 0, -q, q)
+    sin_half = q[..., 1:].norm(dim=-1, keepdim=True)
+    angle = 2 * torch.atan2(sin_half, q[..., :1])
+    scale = torch.where(sin_half > 1e-8, angle / sin_half.clamp_min(1e-8),
+                        2.0 + sin_half**2 / 3)
+    return q[..., 1:] * scale
+
+
+def next_commanded_quat(quat: torch.Tensor, rotation_action: torch.Tensor) -> torch.Tensor:
+    """The target orientation after one step's rotation action (..., 3), as ``step`` turns it."""
+    turned = quat_multiply(rotvec_to_quat(ROTATION_SCALE * rotation_action), quat)
+    return turned / turned.norm(dim=-1, keepdim=True)
+
+
+def commanded_rotations(frames: dict[str, np.ndarray]) -> np.ndarray:
+    """Recorded frames (``action`` (N, A), ``ee_quat`` (N, 4), ``t`` (N,): the step in
+    its episode) -> (N, 3) the commanded orientation after each action, as a rotation
+    vector (rad, world frame), integrated from each episode's first ``ee_quat``."""
+    actions = torch.as_tensor(np.asarray(frames["action"]), dtype=torch.float64)
+    observed = torch.as_tensor(np.asarray(frames[QUAT_KEY]), dtype=torch.float64)
+    out = torch.empty(len(actions), 3, dtype=torch.float64)
+    quat = None
+    for row, step in enumerate(np.asarray(frames["t"])):
+        if step == 0 or quat is None:
+            quat = observed[row] / observed[row].norm()
+        quat = next_commanded_quat(quat, actions[row, 3:6])
+        out[row] = quat_to_rotvec(quat)
+    return out.numpy().astype(np.float32)
+
+
+def relative_rotations(rotvec: torch.Tensor, anchor: torch.Tensor, sign: float) -> torch.Tensor:
+    """(B, H, 3) orientations as rotation vectors <-> relative to ``anchor`` (B, 4):
+    ``sign`` -1 from world to relative, +1 back."""
+    anchor = (anchor / anchor.norm(dim=-1, keepdim=True))[:, None].expand(
+        *rotvec.shape[:-1], 4)
+    if sign < 0:
+        return quat_to_rotvec(quat_multiply(rotvec_to_quat(rotvec), quat_conjugate(anchor)))
+    return quat_to_rotvec(quat_multiply(rotvec_to_quat(rotvec), anchor))
+
+
+def rotation_action(orientation: np.ndarray, commanded_quat: np.ndarray) -> np.ndarray:
+    """A predicted orientation (3,) rad and the current target (4,) -> the env's
+    rotation action (3,), unclipped: the turn from the one to the other."""
+    turn = quat_multiply(rotvec_to_quat(torch.as_tensor(orientation, dtype=torch.float64)),
+                         quat_conjugate(torch.as_tensor(commanded_quat, dtype=torch.float64)))
+    return (quat_to_rotvec(turn) / ROTATION_SCALE).numpy().astype(np.float32)

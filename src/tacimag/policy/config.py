@@ -63,6 +63,10 @@ class PolicyConfig:
             store has it; imported datasets train with ``delta``). Measured on
             ``pih`` (docs/results.md, section 12): vision 27/60 -> 38/60,
             ff_real 26/60 -> 41/60.
+        rotation_actions: the same for the rotation: ``delta`` (the env's
+            turn; the default) or ``relative`` (the commanded orientations of
+            the horizon, rotation vectors relative to the TCP's orientation at
+            the query; ``policy.actions``).
         crop: random-crop fraction for the camera (centre crop at inference).
         tactile_image_size: TacRGB is resized to this (H, W) before encoding.
         n_obs_steps, horizon, n_action_steps: see the module docstring.
@@ -97,6 +101,7 @@ class PolicyConfig:
     force_field_pool: str = "mean"
     force_field_input: str = "linear"
     position_actions: str = "relative"
+    rotation_actions: str = "delta"
     crop: float = 0.9
     tactile_image_size: tuple[int, int] = (60, 80)
     n_obs_steps: int = 2
@@ -190,6 +195,9 @@ class PolicyConfig:
         if self.position_actions not in ("delta", "relative"):
             raise ValueError(f"position_actions must be 'delta' or 'relative', "
                              f"got {self.position_actions!r}")
+        if self.rotation_actions not in ("delta", "relative"):
+            raise ValueError(f"rotation_actions must be 'delta' or 'relative', "
+                             f"got {self.rotation_actions!r}")
         if self.mixed_precision not in ("no", "bf16"):
             raise ValueError("mixed_precision must be 'no' or 'bf16'")
 
@@ -204,5 +212,5 @@ class PolicyConfig:
         # force field as it was and averaged it (today's defaults, spelt out so
         # that changing a default never changes what an old file loads as)
         data = {"force_field_pool": "mean", "force_field_input": "linear",
-                "position_actions": "delta", **data}
+                "position_actions": "delta", "rotation_actions": "delta", **data}
         return config_from_dict(cls, data, ("down_dims", "tactile_image_size", "image_size"))

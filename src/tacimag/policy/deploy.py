@@ -27,7 +27,14 @@ import numpy as np
 import torch
 
 from tacimag.data.frames import TARGET_KEY
-from tacimag.policy.actions import chunk_to_deltas, env_action
+from tacimag.policy.actions import (
+    QUAT_KEY,
+    chunk_to_deltas,
+    env_action,
+    next_commanded_quat,
+    rotation_action,
+    rotvec_to_quat,
+)
 from tacimag.policy.model import DiffusionPolicy
 from tacimag.policy.pretrained import load_policy
 from tacimag.policy.tactile import strip_tactile
@@ -55,6 +62,8 @@ class PolicyRunner:
         self.generator = torch.Generator().manual_seed(self.seed)
         self.last_tactile = None  # what the policy saw at its last query (for videos)
         self.last_position = None  # a relative policy's last commanded position (m)
+        self.last_orientation = None  # ... and orientation (rotation vector, rad)
+        self.commanded_quat = None  # the target orientation, from the actions sent
 
     def _observe(self, obs: dict) -> None:
         obs = strip_tactile(obs, self.policy.tactile.reads)
@@ -88,18 +97,35 @@ class PolicyRunner:
             with self.model_lock:
                 chunk = self.predict_chunk()
             self.queue.extend(chunk[: self.policy.config.n_action_steps])
-        action = self.queue.popleft()
-        if self.policy.config.position_actions == "relative":
+        action = np.array(self.queue.popleft(), dtype=np.float32)
+        config = self.policy.config
+        if config.rotation_actions == "relative":
+            # an orientation: the turn from the target orientation, which this runner
+            # keeps from the actions it sent (it starts where the first obs shows the TCP)
+            if self.commanded_quat is None:
+                self.commanded_quat = np.asarray(obs[QUAT_KEY], np.float64)
+            self.last_orientation = action[3:6].copy()
+            action[3:6] = rotation_action(action[3:6], self.commanded_quat)
+        if config.position_actions == "relative":
             # a commanded position: the env's delta from the target observed now
-            self.last_position = action[:3]
+            self.last_position = action[:3].copy()
             action = env_action(action, obs[TARGET_KEY])
-        return np.clip(action, -1.0, 1.0)
+        action = np.clip(action, -1.0, 1.0)
+        if config.rotation_actions == "relative":
+            self.commanded_quat = next_commanded_quat(
+                torch.as_tensor(self.commanded_quat, dtype=torch.float64),
+                torch.as_tensor(action[3:6], dtype=torch.float64)).numpy()
+        return action
 
     def queued_actions(self) -> np.ndarray:
         """(k, A) env actions still queued after the last ``act`` (a relative policy's
         positions as moves, each from the one before it, the first from the position
         the last ``act`` commanded: what runs if the controller keeps up)."""
         rest = np.asarray(list(self.queue), np.float32).reshape(-1, self.policy.spec.action_dim)
-        if self.policy.config.position_actions == "relative" and len(rest):
-            rest = chunk_to_deltas(rest[None], self.last_position[None])[0]
+        config = self.policy.config
+        if len(rest):
+            target = self.last_position[None] if config.position_actions == "relative" else None
+            quat = (rotvec_to_quat(torch.as_tensor(self.last_orientation[None])).numpy()
+                    if config.rotation_actions == "relative" else None)
+            rest = chunk_to_deltas(rest[None], target, quat)[0]
         return np.clip(rest, -1.0, 1.0)

@@ -32,7 +32,13 @@ from torch import nn
 from tacimag.data.frames import TARGET_KEY
 from tacimag.models.encoders import crop_images, make_image_encoder, uint8_to_unit
 from tacimag.models.unet1d import ConditionalUNet1D
-from tacimag.policy.actions import MIN_RELATIVE_RANGE, TCP_KEY
+from tacimag.policy.actions import (
+    MIN_RELATIVE_RANGE,
+    MIN_RELATIVE_TURN,
+    QUAT_KEY,
+    TCP_KEY,
+    relative_rotations,
+)
 from tacimag.policy.config import PolicyConfig
 from tacimag.policy.tactile import TactileSource, strip_tactile
 
@@ -207,9 +213,7 @@ class DiffusionPolicy(nn.Module):
         """batch: observation keys (B, T_obs, ...) and ``action`` (B, horizon, A)."""
         cond = self.encode(batch, train=True, generator=generator)
         device = cond.device
-        actions = batch["action"].to(device).float()
-        if self.config.position_actions == "relative":
-            actions = self._relative(actions, batch, sign=-1.0)
+        actions = self._relative(batch["action"].to(device).float(), batch, sign=-1.0)
         actions = _minmax(actions, self.action_min, self.action_max)
         noise = torch.randn(actions.shape, generator=generator).to(device)
         steps = torch.randint(0, self.config.num_train_timesteps, (len(actions),),
@@ -219,10 +223,22 @@ class DiffusionPolicy(nn.Module):
         return F.mse_loss(self.unet(noisy, steps, cond).float(), target)
 
     def _relative(self, actions: torch.Tensor, obs: dict, sign: float) -> torch.Tensor:
-        """(B, H, A) actions with x, y, z moved by ``sign`` x the TCP (B, 3) of the last
-        observation step: commanded positions <-> relative to the TCP (policy.actions)."""
-        tcp = obs[TCP_KEY][:, -1].to(actions.device).float()
-        return torch.cat([actions[..., :3] + sign * tcp[:, None], actions[..., 3:]], dim=-1)
+        return self._relative_to(self.config, actions, obs, sign)
+
+    @staticmethod
+    def _relative_to(config: PolicyConfig, actions: torch.Tensor, obs: dict, sign: float
+                     ) -> torch.Tensor:
+        """(B, H, A) actions, where ``config`` says so, from world poses to poses
+        relative to the TCP of the last observation step (``sign`` -1) or back (+1):
+        x, y, z by the TCP's position (B, 3), the rotation by its orientation (B, 4)."""
+        parts = [actions[..., :3], actions[..., 3:6], actions[..., 6:]]
+        if config.position_actions == "relative":
+            tcp = obs[TCP_KEY][:, -1].to(actions.device).float()
+            parts[0] = parts[0] + sign * tcp[:, None]
+        if config.rotation_actions == "relative":
+            quat = obs[QUAT_KEY][:, -1].to(actions.device).float()
+            parts[1] = relative_rotations(parts[1], quat, sign)
+        return torch.cat(parts, dim=-1)
 
     # ------------------------------------------------------------ inference
     @torch.no_grad()
@@ -240,10 +256,7 @@ class DiffusionPolicy(nn.Module):
         for k in self.sampler.timesteps:
             x = self.sampler.step(self.unet(x, k, cond), k, x).prev_sample
         span = self.action_max - self.action_min
-        actions = (x + 1.0) / 2.0 * span + self.action_min
-        if self.config.position_actions == "relative":
-            actions = self._relative(actions, obs, sign=1.0)
-        actions = actions.cpu()
+        actions = self._relative((x + 1.0) / 2.0 * span + self.action_min, obs, sign=1.0).cpu()
         if tactile is not None:
             tactile = tactile.cpu()
         return (actions, tactile) if return_tactile else actions
@@ -268,18 +281,22 @@ def widened_range(low: np.ndarray, high: np.ndarray, min_range: np.ndarray | flo
 def fit_policy_spec(task: str, camera_key: str, state_keys: tuple[str, ...],
                     frames: dict[str, np.ndarray], modality: str | None,
                     tactile: np.ndarray | None, actions: np.ndarray | None = None,
-                    relative_positions: bool = False) -> PolicySpec:
+                    relative_positions: bool = False,
+                    relative_turns: bool = False) -> PolicySpec:
     """Normalisation statistics from the training frames.
 
     ``actions`` (M, A): the values the policy learns to predict, where they are not
     the frames' ``action`` (relative commanded positions: every (query, horizon
-    step) pair); with ``relative_positions`` their x, y, z are metres.
+    step) pair); with ``relative_positions`` their x, y, z are metres, with
+    ``relative_turns`` their rotation dimensions radians.
     """
     state = np.concatenate([frames[k].reshape(len(frames[k]), -1) for k in state_keys], 1)
     actions = frames["action"] if actions is None else actions
     action_floor = np.full(actions.shape[1], MIN_ACTION_RANGE)
     if relative_positions:
         action_floor[:3] = MIN_RELATIVE_RANGE
+    if relative_turns:
+        action_floor[3:6] = MIN_RELATIVE_TURN
     a_min, a_max = widened_range(actions.min(axis=0), actions.max(axis=0), action_floor)
     state_floor = np.concatenate([
         np.full(frames[k].reshape(len(frames[k]), -1).shape[1], MIN_STATE_RANGE.get(k, 1e-6))

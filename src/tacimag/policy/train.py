@@ -21,7 +21,7 @@ from tacimag.imagination.config import DATASET_KEY
 from tacimag.imagination.pretrained import check_model_folder
 from tacimag.models.checkpoint import CheckpointError, write_tensors
 from tacimag.models.training import TrainSettings, check_run_folder, run_training
-from tacimag.policy.actions import TCP_KEY, commanded_positions
+from tacimag.policy.actions import QUAT_KEY, TCP_KEY, commanded_positions, commanded_rotations
 from tacimag.policy.config import PolicyConfig
 from tacimag.policy.model import DiffusionPolicy, fit_policy_spec, resize_camera
 from tacimag.policy.pretrained import file_sha256, make_tactile_source, save_policy
@@ -83,6 +83,7 @@ def train_policy(data: str, out: str, config: PolicyConfig, imagination: str | N
         obs_keys += [k for k in source.model.required_keys if k not in obs_keys]
 
     relative = config.position_actions == "relative"
+    turning = config.rotation_actions == "relative"
     if relative and TARGET_KEY not in keys_state:
         raise DatasetError(data, f"has no {TARGET_KEY!r} (the commanded position), which "
                                  "position_actions='relative' learns from; train it with "
@@ -93,16 +94,21 @@ def train_policy(data: str, out: str, config: PolicyConfig, imagination: str | N
     frames = load_frames(store, [*obs_keys, "action"], all_ids)
     episode_ends = np.cumsum([np.sum(frames["episode"] == i) for i in all_ids])
     label_values = None
-    if relative:
-        # the sampler hands out commanded positions; the policy subtracts the TCP of
-        # each query, so the statistics are those of every (query, step) pair
-        frames["action"] = commanded_positions(frames)
-        labels = SequenceSampler({k: frames[k] for k in (TCP_KEY, "action")}, episode_ends,
-                                 [TCP_KEY], n_obs=config.n_obs_steps, horizon=config.horizon,
-                                 episodes=train_ids)
-        pairs = labels.sample(np.arange(len(labels)))
-        pairs["action"][..., :3] -= pairs[TCP_KEY][:, -1:, :3]
-        label_values = pairs["action"].reshape(-1, pairs["action"].shape[-1])
+    if relative or turning:
+        # the sampler hands out commanded poses; the policy makes them relative to the
+        # TCP of each query, so the statistics are those of every (query, step) pair
+        commanded = frames["action"].copy()
+        if relative:
+            commanded[:, :3] = commanded_positions(frames)[:, :3]
+        if turning:
+            commanded[:, 3:6] = commanded_rotations(frames)
+        frames["action"] = commanded
+        labels = SequenceSampler({k: frames[k] for k in (TCP_KEY, QUAT_KEY, "action")},
+                                 episode_ends, [TCP_KEY, QUAT_KEY], n_obs=config.n_obs_steps,
+                                 horizon=config.horizon, episodes=train_ids)
+        pairs = {k: torch.from_numpy(v) for k, v in labels.sample(np.arange(len(labels))).items()}
+        relative_pairs = DiffusionPolicy._relative_to(config, pairs["action"], pairs, sign=-1.0)
+        label_values = relative_pairs.reshape(-1, relative_pairs.shape[-1]).numpy()
     train_rows = np.isin(frames["episode"], train_ids)
     fit_frames = {k: v[train_rows] for k, v in frames.items()}
     data_arrays = {k: frames[k] for k in [*obs_keys, "action"]}
@@ -130,7 +136,7 @@ def train_policy(data: str, out: str, config: PolicyConfig, imagination: str | N
                                     torch.Generator().manual_seed(config.seed))[:, 0].numpy()
     spec = fit_policy_spec(store.attrs.get("task", "unknown"), camera, keys_state, fit_frames,
                            config.modality, tactile_values, actions=label_values,
-                           relative_positions=relative)
+                           relative_positions=relative, relative_turns=turning)
     torch.manual_seed(config.seed)  # the initial weights: the same seed, the same run
     policy = DiffusionPolicy(config, spec, training_source)
 
