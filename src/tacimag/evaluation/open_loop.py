@@ -7,8 +7,10 @@ compared with the demonstrated a_t .. a_{t+7} (edge-padded at the episode's
 end, as in training). The yardstick is the *mean-action baseline*: the
 training episodes' mean action, predicted everywhere. A policy that has
 learned nothing from its observations scores about the baseline; the issue's
-bar for a policy that learned is a third of it. A ``relative`` policy's
-commanded positions are compared as the moves between them (``chunk_to_deltas``).
+bar for a policy that learned is a third of it. A ``relative`` policy is
+scored on what it learns, its commanded poses relative to the TCP at the query
+(``open_loop_error``): compared as the moves between them, two nearly right
+positions would make a wrong move.
 
 Errors are mean absolute differences in action units (the env's [-1, 1]), per
 action dimension and averaged over the dimensions that move (those whose
@@ -24,9 +26,37 @@ import torch
 from tacimag.data.frames import TARGET_KEY, load_frames
 from tacimag.data.sequences import SequenceSampler
 from tacimag.data.store import EpisodeStore
-from tacimag.policy.actions import QUAT_KEY, chunk_to_deltas
+from tacimag.policy.actions import QUAT_KEY, TCP_KEY, commanded_actions, in_action_units
+from tacimag.policy.model import DiffusionPolicy
 
 MIN_MOVING_RANGE = 0.1  # action units
+
+
+def _learnt_sequences(policy, store: EpisodeStore, episodes: list[int],
+                      observed: bool = True) -> SequenceSampler:
+    """(observation, learnt action) sequences of ``episodes``: the recorded actions,
+    or the commanded poses a relative policy learns (``policy.actions``); with
+    ``observed`` False only the TCP's pose is observed (for the baseline's mean)."""
+    config = policy.config
+    keys = [*policy.observation_keys] if observed else []
+    keys = list(dict.fromkeys([*keys, TCP_KEY, QUAT_KEY]))
+    if config.position_actions == "relative":
+        keys = list(dict.fromkeys([*keys, TARGET_KEY]))
+    frames = load_frames(store, [*keys, "action"], list(episodes))
+    frames["action"] = commanded_actions(frames, config.position_actions,
+                                         config.rotation_actions)
+    ends = np.cumsum([np.sum(frames["episode"] == e) for e in episodes])
+    return SequenceSampler({k: frames[k] for k in [*keys, "action"]}, ends, keys,
+                           n_obs=config.n_obs_steps, horizon=config.horizon)
+
+
+def _in_policy_terms(policy, actions: np.ndarray, batch: dict) -> np.ndarray:
+    """(B, H, A) world actions -> relative to the query's TCP where the policy learns
+    so, in the env's action units."""
+    config = policy.config
+    obs = {k: torch.from_numpy(np.ascontiguousarray(batch[k])) for k in (TCP_KEY, QUAT_KEY)}
+    relative = DiffusionPolicy._relative_to(config, torch.from_numpy(actions).float(), obs, -1.0)
+    return in_action_units(relative.numpy(), config.position_actions, config.rotation_actions)
 
 
 def open_loop_error(policy, store: EpisodeStore, episodes: list[int],
@@ -34,36 +64,37 @@ def open_loop_error(policy, store: EpisodeStore, episodes: list[int],
     """Policy vs mean-action baseline on ``episodes``; baseline mean from
     ``baseline_episodes`` (the training episodes).
 
+    Errors are taken in what the policy learns: for ``relative`` position or
+    rotation actions, the commanded poses relative to the query's TCP (in action
+    units: 0.01 m, 0.05 rad), and the baseline is their mean over the training
+    episodes' (query, step) pairs.
+
     Returns ``{"policy": [A], "baseline": [A], "moving": [A] bool, "policy_mean",
     "baseline_mean", "ratio"}``; ``ratio`` = policy_mean / baseline_mean.
     """
     keys = list(policy.observation_keys)
-    frames = load_frames(store, [*keys, "action"], list(episodes))
-    ends = np.cumsum([np.sum(frames["episode"] == e) for e in episodes])
-    sampler = SequenceSampler({k: frames[k] for k in [*keys, "action"]}, ends, keys,
-                              n_obs=policy.config.n_obs_steps, horizon=policy.config.horizon)
-    anchors = np.arange(0, len(sampler), stride)
-    mean_action = load_frames(store, ["action"], list(baseline_episodes))["action"].mean(0)
-    generator = torch.Generator().manual_seed(seed)
     executed = policy.config.n_action_steps
-    errors, base_errors = [], []
+    reference = _learnt_sequences(policy, store, list(baseline_episodes), observed=False)
+    every = reference.sample(np.arange(len(reference)))
+    mean_action = _in_policy_terms(policy, every["action"], every)[:, :executed].reshape(
+        -1, every["action"].shape[-1]).mean(0)
+    sampler = _learnt_sequences(policy, store, list(episodes))
+    anchors = np.arange(0, len(sampler), stride)
+    generator = torch.Generator().manual_seed(seed)
+    errors, base_errors, shown = [], [], []
     for start in range(0, len(anchors), 64):
         batch = sampler.sample(anchors[start:start + 64])
         obs = {k: torch.from_numpy(np.ascontiguousarray(batch[k])) for k in keys}
         predicted = policy.predict_actions(obs, generator=generator).numpy()
-        relative = policy.config.position_actions == "relative"
-        turning = policy.config.rotation_actions == "relative"
-        if relative or turning:
-            # the rotation's start: the observed orientation (the target's is not observed)
-            predicted = chunk_to_deltas(predicted, batch[TARGET_KEY][:, -1] if relative else None,
-                                        batch[QUAT_KEY][:, -1] if turning else None)
-        predicted = predicted[:, :executed]
-        demonstrated = batch["action"][:, :executed]
-        errors.append(np.abs(predicted - demonstrated).reshape(-1, demonstrated.shape[-1]))
-        base_errors.append(np.abs(mean_action - demonstrated).reshape(-1, demonstrated.shape[-1]))
+        predicted = _in_policy_terms(policy, predicted, batch)[:, :executed]
+        demonstrated = _in_policy_terms(policy, batch["action"], batch)[:, :executed]
+        width = demonstrated.shape[-1]
+        errors.append(np.abs(predicted - demonstrated).reshape(-1, width))
+        base_errors.append(np.abs(mean_action - demonstrated).reshape(-1, width))
+        shown.append(demonstrated.reshape(-1, width))
     per_dim = np.concatenate(errors).mean(0)
     per_dim_base = np.concatenate(base_errors).mean(0)
-    actions = frames["action"]
+    actions = np.concatenate(shown)
     moving = (actions.max(0) - actions.min(0)) > MIN_MOVING_RANGE
     policy_mean = float(per_dim[moving].mean())
     baseline_mean = float(per_dim_base[moving].mean())

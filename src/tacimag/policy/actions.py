@@ -159,3 +159,30 @@ def rotation_action(orientation: np.ndarray, commanded_quat: np.ndarray) -> np.n
     turn = quat_multiply(rotvec_to_quat(torch.as_tensor(orientation, dtype=torch.float64)),
                          quat_conjugate(torch.as_tensor(commanded_quat, dtype=torch.float64)))
     return (quat_to_rotvec(turn) / ROTATION_SCALE).numpy().astype(np.float32)
+
+
+def commanded_actions(frames: dict[str, np.ndarray], position_actions: str,
+                      rotation_actions: str) -> np.ndarray:
+    """(N, A) what a policy learns from recorded frames, in world terms: the
+    recorded actions with, where ``relative``, x, y, z replaced by the commanded
+    position (m) and the rotation by the commanded orientation (rotation vector,
+    rad). The policy makes them relative to each query's TCP."""
+    actions = np.array(frames["action"], dtype=np.float32)
+    if position_actions == "relative":
+        actions[:, :3] = commanded_positions(frames)[:, :3]
+    if rotation_actions == "relative":
+        actions[:, 3:6] = commanded_rotations(frames)
+    return actions
+
+
+def in_action_units(relative: np.ndarray, position_actions: str,
+                    rotation_actions: str) -> np.ndarray:
+    """(..., A) relative poses -> the env's action units (a relative position in
+    ``POSITION_SCALE`` units, a turn in ``ROTATION_SCALE`` units), so that errors
+    compare with those of a ``delta`` policy."""
+    out = np.array(relative, dtype=np.float32)
+    if position_actions == "relative":
+        out[..., :3] /= POSITION_SCALE
+    if rotation_actions == "relative":
+        out[..., 3:6] /= ROTATION_SCALE
+    return out

@@ -21,7 +21,7 @@ from tacimag.imagination.config import DATASET_KEY
 from tacimag.imagination.pretrained import check_model_folder
 from tacimag.models.checkpoint import CheckpointError, write_tensors
 from tacimag.models.training import TrainSettings, check_run_folder, run_training
-from tacimag.policy.actions import QUAT_KEY, TCP_KEY, commanded_positions, commanded_rotations
+from tacimag.policy.actions import QUAT_KEY, TCP_KEY, commanded_actions
 from tacimag.policy.config import PolicyConfig
 from tacimag.policy.model import DiffusionPolicy, fit_policy_spec, resize_camera
 from tacimag.policy.pretrained import file_sha256, make_tactile_source, save_policy
@@ -97,12 +97,8 @@ def train_policy(data: str, out: str, config: PolicyConfig, imagination: str | N
     if relative or turning:
         # the sampler hands out commanded poses; the policy makes them relative to the
         # TCP of each query, so the statistics are those of every (query, step) pair
-        commanded = frames["action"].copy()
-        if relative:
-            commanded[:, :3] = commanded_positions(frames)[:, :3]
-        if turning:
-            commanded[:, 3:6] = commanded_rotations(frames)
-        frames["action"] = commanded
+        frames["action"] = commanded_actions(frames, config.position_actions,
+                                             config.rotation_actions)
         labels = SequenceSampler({k: frames[k] for k in (TCP_KEY, QUAT_KEY, "action")},
                                  episode_ends, [TCP_KEY, QUAT_KEY], n_obs=config.n_obs_steps,
                                  horizon=config.horizon, episodes=train_ids)
