@@ -186,18 +186,15 @@ class PolicyConfig:
             raise ValueError(f"imagination_samples must be >= 0, got {self.imagination_samples}")
         if self.prediction_type not in ("epsilon", "sample"):
             raise ValueError("prediction_type must be 'epsilon' or 'sample'")
-        if self.force_field_input not in ("asinh", "linear"):
-            raise ValueError(f"force_field_input must be 'asinh' or 'linear', "
-                             f"got {self.force_field_input!r}")
-        if self.force_field_pool not in ("flatten", "mean"):
-            raise ValueError(f"force_field_pool must be 'flatten' or 'mean', "
-                             f"got {self.force_field_pool!r}")
-        if self.position_actions not in ("delta", "relative"):
-            raise ValueError(f"position_actions must be 'delta' or 'relative', "
-                             f"got {self.position_actions!r}")
-        if self.rotation_actions not in ("delta", "relative"):
-            raise ValueError(f"rotation_actions must be 'delta' or 'relative', "
-                             f"got {self.rotation_actions!r}")
+        choices = {"force_field_input": ("asinh", "linear"),
+                   "force_field_pool": ("flatten", "mean"),
+                   "position_actions": ("delta", "relative"),
+                   "rotation_actions": ("delta", "relative")}
+        for name, allowed in choices.items():
+            value = getattr(self, name)
+            if value not in allowed:
+                raise ValueError(f"{name} must be {' or '.join(map(repr, allowed))}, "
+                                 f"got {value!r}")
         if self.mixed_precision not in ("no", "bf16"):
             raise ValueError("mixed_precision must be 'no' or 'bf16'")
 
