@@ -1,4 +1,5 @@
-"""What the policy predicts for the position part of an action (``PolicyConfig.position_actions``).
+"""What a policy predicts for the position and rotation of an action (``PolicyConfig``'s
+``position_actions``, ``rotation_actions``).
 
 The environment's action moves the controller's target (the commanded TCP
 position, observed as ``ee_target_pos``) by ``POSITION_SCALE`` m per unit:
