@@ -26,8 +26,13 @@ import torch
 from tacimag.data.frames import TARGET_KEY, load_frames
 from tacimag.data.sequences import SequenceSampler
 from tacimag.data.store import EpisodeStore
-from tacimag.policy.actions import QUAT_KEY, TCP_KEY, commanded_actions, in_action_units
-from tacimag.policy.model import DiffusionPolicy
+from tacimag.policy.actions import (
+    QUAT_KEY,
+    TCP_KEY,
+    commanded_actions,
+    in_action_units,
+    relative_poses,
+)
 
 MIN_MOVING_RANGE = 0.1  # action units
 
@@ -55,7 +60,8 @@ def _in_policy_terms(policy, actions: np.ndarray, batch: dict) -> np.ndarray:
     so, in the env's action units."""
     config = policy.config
     obs = {k: torch.from_numpy(np.ascontiguousarray(batch[k])) for k in (TCP_KEY, QUAT_KEY)}
-    relative = DiffusionPolicy._relative_to(config, torch.from_numpy(actions).float(), obs, -1.0)
+    relative = relative_poses(torch.from_numpy(actions).float(), obs, config.position_actions,
+                              config.rotation_actions, sign=-1.0)
     return in_action_units(relative.numpy(), config.position_actions, config.rotation_actions)
 
 

@@ -187,3 +187,19 @@ def in_action_units(relative: np.ndarray, position_actions: str,
     if rotation_actions == "relative":
         out[..., 3:6] /= ROTATION_SCALE
     return out
+
+
+def relative_poses(actions: torch.Tensor, obs: dict, position_actions: str,
+                   rotation_actions: str, sign: float) -> torch.Tensor:
+    """(B, H, A) actions, where the settings say ``relative``, from world poses to
+    poses relative to the TCP of the last observation step (``sign`` -1) or back
+    (+1): x, y, z by ``obs[TCP_KEY]`` (B, T_obs, 3), the rotation by
+    ``obs[QUAT_KEY]`` (B, T_obs, 4)."""
+    parts = [actions[..., :3], actions[..., 3:6], actions[..., 6:]]
+    if position_actions == "relative":
+        tcp = obs[TCP_KEY][:, -1].to(actions.device).float()
+        parts[0] = parts[0] + sign * tcp[:, None]
+    if rotation_actions == "relative":
+        quat = obs[QUAT_KEY][:, -1].to(actions.device).float()
+        parts[1] = relative_rotations(parts[1], quat, sign)
+    return torch.cat(parts, dim=-1)

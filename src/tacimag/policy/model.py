@@ -32,13 +32,7 @@ from torch import nn
 from tacimag.data.frames import TARGET_KEY
 from tacimag.models.encoders import crop_images, make_image_encoder, uint8_to_unit
 from tacimag.models.unet1d import ConditionalUNet1D
-from tacimag.policy.actions import (
-    MIN_RELATIVE_RANGE,
-    MIN_RELATIVE_TURN,
-    QUAT_KEY,
-    TCP_KEY,
-    relative_rotations,
-)
+from tacimag.policy.actions import MIN_RELATIVE_RANGE, MIN_RELATIVE_TURN, relative_poses
 from tacimag.policy.config import PolicyConfig
 from tacimag.policy.tactile import TactileSource, strip_tactile
 
@@ -223,22 +217,9 @@ class DiffusionPolicy(nn.Module):
         return F.mse_loss(self.unet(noisy, steps, cond).float(), target)
 
     def _relative(self, actions: torch.Tensor, obs: dict, sign: float) -> torch.Tensor:
-        return self._relative_to(self.config, actions, obs, sign)
-
-    @staticmethod
-    def _relative_to(config: PolicyConfig, actions: torch.Tensor, obs: dict, sign: float
-                     ) -> torch.Tensor:
-        """(B, H, A) actions, where ``config`` says so, from world poses to poses
-        relative to the TCP of the last observation step (``sign`` -1) or back (+1):
-        x, y, z by the TCP's position (B, 3), the rotation by its orientation (B, 4)."""
-        parts = [actions[..., :3], actions[..., 3:6], actions[..., 6:]]
-        if config.position_actions == "relative":
-            tcp = obs[TCP_KEY][:, -1].to(actions.device).float()
-            parts[0] = parts[0] + sign * tcp[:, None]
-        if config.rotation_actions == "relative":
-            quat = obs[QUAT_KEY][:, -1].to(actions.device).float()
-            parts[1] = relative_rotations(parts[1], quat, sign)
-        return torch.cat(parts, dim=-1)
+        """``policy.actions.relative_poses`` with this policy's settings."""
+        return relative_poses(actions, obs, self.config.position_actions,
+                              self.config.rotation_actions, sign)
 
     # ------------------------------------------------------------ inference
     @torch.no_grad()

@@ -21,7 +21,7 @@ from tacimag.imagination.config import DATASET_KEY
 from tacimag.imagination.pretrained import check_model_folder
 from tacimag.models.checkpoint import CheckpointError, write_tensors
 from tacimag.models.training import TrainSettings, check_run_folder, run_training
-from tacimag.policy.actions import QUAT_KEY, TCP_KEY, commanded_actions
+from tacimag.policy.actions import QUAT_KEY, TCP_KEY, commanded_actions, relative_poses
 from tacimag.policy.config import PolicyConfig
 from tacimag.policy.model import DiffusionPolicy, fit_policy_spec, resize_camera
 from tacimag.policy.pretrained import file_sha256, make_tactile_source, save_policy
@@ -103,7 +103,8 @@ def train_policy(data: str, out: str, config: PolicyConfig, imagination: str | N
                                  episode_ends, [TCP_KEY, QUAT_KEY], n_obs=config.n_obs_steps,
                                  horizon=config.horizon, episodes=train_ids)
         pairs = {k: torch.from_numpy(v) for k, v in labels.sample(np.arange(len(labels))).items()}
-        relative_pairs = DiffusionPolicy._relative_to(config, pairs["action"], pairs, sign=-1.0)
+        relative_pairs = relative_poses(pairs["action"], pairs, config.position_actions,
+                                        config.rotation_actions, sign=-1.0)
         label_values = relative_pairs.reshape(-1, relative_pairs.shape[-1]).numpy()
     train_rows = np.isin(frames["episode"], train_ids)
     fit_frames = {k: v[train_rows] for k, v in frames.items()}
