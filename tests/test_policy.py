@@ -317,3 +317,58 @@ def test_frames_resized_once_before_training_encode_as_a_query_does(world, runs)
         from_raw = policy.encode({**state, "rgb_wrist": two_steps(raw)}, train=False)
         from_once = policy.encode({**state, "rgb_wrist": two_steps(once)}, train=False)
     torch.testing.assert_close(from_raw, from_once, rtol=0, atol=0)
+
+
+def test_a_policy_reads_every_camera_it_was_given(world, tmp_path):
+    import torch
+
+    from tacimag.policy.server import observation_spec
+
+    run = train_policy(world["data"], str(tmp_path / "two"),
+                       tiny_policy("vision", cameras=("rgb_wrist", "rgb_front")), progress=False)
+    policy = load_policy(run)
+    assert policy.spec.camera_keys == ("rgb_wrist", "rgb_front")
+    assert len(policy.camera_encoders) == 2
+    assert list(observation_spec(policy))[:2] == ["rgb_wrist", "rgb_front"]
+    env = make("pih")
+    obs, _ = env.reset(seed=2)
+    batch = {k: torch.from_numpy(np.stack([obs[k]] * 2)[None]) for k in policy.observation_keys}
+
+    def predicted(observation):
+        return policy.predict_actions(observation, torch.Generator().manual_seed(0))
+
+    base = predicted(batch)
+    np.testing.assert_array_equal(base, predicted(batch))  # the same input, the same output
+    for key in ("rgb_wrist", "rgb_front"):  # each camera reaches the actions
+        dark = {**batch, key: torch.zeros_like(batch[key])}
+        assert not torch.equal(predicted(dark), base), key
+    with pytest.raises(ValueError, match="distinct camera keys"):
+        tiny_policy("vision", cameras=("rgb_wrist", "rgb_wrist")).validate()
+
+
+def test_a_run_saved_with_one_camera_under_the_old_names_loads(runs, tmp_path):
+    """Runs saved before policies read several cameras name one ``camera_key`` and
+    their weights ``vision_encoder.*``: they load and act as they did."""
+    import json
+    import shutil
+
+    from tacimag.models.checkpoint import write_tensors
+
+    old = tmp_path / "old"
+    shutil.copytree(runs["ff_real"], old)
+    cfg = json.loads((old / "config.json").read_text())
+    cfg["run_dir"] = str(old)
+    cfg["config"]["camera"] = cfg["config"].pop("cameras")
+    spec = cfg["spec"]
+    spec["camera_key"], = spec.pop("camera_keys")
+    spec["camera_shape"], = spec.pop("camera_shapes")
+    (old / "config.json").write_text(json.dumps(sealed({k: v for k, v in cfg.items()
+                                                        if k != "json_sha256"})))
+    tensors = read_tensors(old / "policy.safetensors")
+    write_tensors({k.replace("camera_encoders.0.", "vision_encoder."): v
+                   for k, v in tensors.items()}, old / "policy.safetensors")
+    assert any(k.startswith("vision_encoder.") for k in read_tensors(old / "policy.safetensors"))
+    env = make("pih")
+    obs, _ = env.reset(seed=3)
+    np.testing.assert_array_equal(PolicyRunner.load(runs["ff_real"], seed=1).act(obs),
+                                  PolicyRunner.load(old, seed=1).act(obs))

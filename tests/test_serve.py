@@ -54,7 +54,7 @@ def tiny_policy(tactile: str, imagination: Path | None = None, **overrides) -> D
     config = PolicyConfig.quick(tactile, **{**TINY_POLICY, **overrides})
     modality, source = TACTILE_CONFIGS[tactile]
     shape = {"tacff": (10, 14, 3), "tacrgb": (120, 160, 3), None: None}[modality]
-    spec = PolicySpec(task="pih", camera_key="rgb_wrist", camera_shape=CAMERA,
+    spec = PolicySpec(task="pih", camera_keys=("rgb_wrist",), camera_shapes=(CAMERA,),
                       state_keys=("ee_pos", "ee_quat"), state_min=STATE_MIN, state_max=STATE_MAX,
                       action_dim=6, action_min=(-1.0,) * 6, action_max=(1.0,) * 6,
                       tactile_modality=modality, tactile_shape=shape,

@@ -405,7 +405,8 @@ def cmd_train_policy(args) -> int:
     from tacimag.policy.train import train_policy
 
     overrides = {k: v for k, v in (("steps", args.steps), ("seed", args.seed),
-                                   ("batch_size", args.batch_size), ("camera", args.camera),
+                                   ("batch_size", args.batch_size),
+                                   ("cameras", tuple(args.camera) if args.camera else None),
                                    ("checkpoint_every", args.checkpoint_every),
                                    ("position_actions", args.position_actions),
                                    ("rotation_actions", args.rotation_actions))
@@ -598,7 +599,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--steps", type=int)
     p.add_argument("--seed", type=int)
     p.add_argument("--batch-size", type=int)
-    p.add_argument("--camera")
+    p.add_argument("--camera", nargs="+", metavar="KEY",
+                   help="camera key(s) the policy reads, each through its own encoder, e.g. "
+                        "--camera rgb_wrist rgb_front (default: the task's camera)")
     p.add_argument("--checkpoint-every", type=int, help="steps between kept checkpoints")
     p.add_argument("--position-actions", choices=["delta", "relative"],
                    help="predict the env's position moves (delta) or the commanded positions "

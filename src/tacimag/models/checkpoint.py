@@ -100,7 +100,7 @@ def config_from_dict(cls, data: dict, tuple_fields: tuple[str, ...]):
         raise ValueError(f"unknown {cls.__name__} field(s): {sorted(unknown)}")
     values = dict(data)
     for key in tuple_fields:
-        if key in values:
+        if values.get(key) is not None:
             values[key] = tuple(values[key])
     return cls(**values)
 

@@ -54,7 +54,7 @@ def _policy(tactile: str, preset: str) -> DiffusionPolicy:
         shape = (*TACTILE_RGB[preset], 3)
     cam = CAMERA[preset]
     spec = PolicySpec(
-        task="bench", camera_key="rgb_wrist", camera_shape=(cam, cam),
+        task="bench", camera_keys=("rgb_wrist",), camera_shapes=((cam, cam),),
         state_keys=("ee_pos", "ee_quat"), state_min=(-1.0,) * 7, state_max=(1.0,) * 7,
         action_dim=6, action_min=(-1.0,) * 6, action_max=(1.0,) * 6,
         tactile_modality=modality, tactile_shape=shape,

@@ -34,13 +34,17 @@ class PolicyConfig:
         tactile: one of ``TACTILE_CONFIGS``: which representation the policy
             gets and from where (none, the measured signal, or the frozen
             imagination model run online on each observation step).
-        camera: dataset key of the camera (default: the task's camera).
-        encoder: ``small`` (CPU) or ``resnet18`` (GroupNorm), for the camera
+        cameras: dataset keys of the cameras the policy reads, each through its
+            own image encoder (None: the task's camera). Diffusion Policy's
+            real tasks read a wrist and a scene camera together; on the
+            insertion tasks the front camera tells the correction's direction
+            to 7-9 degrees where the wrist tells it to 21-28 (docs/tasks.md).
+        encoder: ``small`` (CPU) or ``resnet18`` (GroupNorm), for each camera
             and, for TacRGB, the tactile image (the same architecture for real
             and imagined TacRGB).
         pool: how the image encoders end: ``spatial_softmax`` (keypoints, as
             Diffusion Policy; keeps where things are) or ``mean``.
-        image_size: the camera image is resized to this (H, W) before the crop
+        image_size: every camera image is resized to this (H, W) before the crop
             (None: the dataset's resolution). 64 x 64 costs ~half of 96 x 96.
         force_field_pool: how the TacFF encoder ends: ``mean`` (a global
             average; the default) or ``flatten`` (keeps where on the pad the
@@ -94,7 +98,7 @@ class PolicyConfig:
     """
 
     tactile: str = "vision"
-    camera: str | None = None
+    cameras: tuple[str, ...] | None = None
     encoder: str = "small"
     pool: str = "spatial_softmax"
     image_size: tuple[int, int] | None = (64, 64)
@@ -167,6 +171,10 @@ class PolicyConfig:
         if self.tactile not in TACTILE_CONFIGS:
             raise ValueError(f"--tactile must be one of {', '.join(TACTILE_CONFIGS)}, "
                              f"got {self.tactile!r}")
+        if self.cameras is not None and (
+                not self.cameras or len(set(self.cameras)) != len(self.cameras)
+                or not all(isinstance(c, str) and c for c in self.cameras)):
+            raise ValueError(f"cameras must be distinct camera keys, got {self.cameras!r}")
         check_float("crop", self.crop, above=0.0, at_most=1.0)
         if self.image_size is not None:
             check_ints("image_size", self.image_size, length=2)
@@ -210,4 +218,8 @@ class PolicyConfig:
         # that changing a default never changes what an old file loads as)
         data = {"force_field_pool": "mean", "force_field_input": "linear",
                 "position_actions": "delta", "rotation_actions": "delta", **data}
-        return config_from_dict(cls, data, ("down_dims", "tactile_image_size", "image_size"))
+        if "camera" in data:  # saved when a policy read one camera
+            camera = data.pop("camera")
+            data["cameras"] = None if camera is None else [camera]
+        return config_from_dict(cls, data, ("down_dims", "tactile_image_size", "image_size",
+                                            "cameras"))

@@ -1,12 +1,12 @@
 """The touch-informed Diffusion Policy (stage 2 of TacImag).
 
-One encoder per modality, features concatenated per observation step and
+One encoder per camera and per tactile modality, features concatenated per observation step and
 flattened over the observation horizon into the global conditioning of a
 temporal 1-D U-Net (FiLM), which denoises a 16-step action sequence with
 DDPM (100 steps, noise prediction) at training and DDIM (10 steps) at
 inference::
 
-    camera (B, 2, H, W, 3) --crop--> image encoder ----------\\
+    each camera (B, 2, H, W, 3) --crop--> its image encoder --\\
     tactile from the source (B, 2, ...) --> tactile encoder ----+--> (B, 2 * D) global cond
     proprio (B, 2, d) --min-max to [-1, 1]---------------------/
                                                                 |
@@ -42,8 +42,8 @@ class PolicySpec:
     """What the policy was fitted to: keys, shapes, normalisation statistics."""
 
     task: str
-    camera_key: str
-    camera_shape: tuple[int, int]
+    camera_keys: tuple[str, ...]
+    camera_shapes: tuple[tuple[int, int], ...]  # (H, W) per camera, as in the data
     state_keys: tuple[str, ...]
     state_min: tuple[float, ...]
     state_max: tuple[float, ...]
@@ -60,6 +60,11 @@ class PolicySpec:
 
     @classmethod
     def from_dict(cls, data: dict) -> PolicySpec:
+        data = dict(data)
+        if "camera_key" in data:  # saved when a policy read one camera
+            data["camera_keys"] = [data.pop("camera_key")]
+            data["camera_shapes"] = [data.pop("camera_shape")]
+        data["camera_shapes"] = [tuple(shape) for shape in data.get("camera_shapes", ())]
         return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})
 
 
@@ -124,10 +129,19 @@ class DiffusionPolicy(nn.Module):
                              f"for {spec.tactile_modality}")
         self.config, self.spec = config, spec
         self.tactile = tactile  # a plain attribute: its model is not part of the policy
-        self.vision_encoder = make_image_encoder(config.encoder, config.pool)
-        h, w = config.image_size or spec.camera_shape
-        self.crop = (max(8, int(round(h * config.crop))), max(8, int(round(w * config.crop))))
-        feature_dim = self.vision_encoder.out_dim + len(spec.state_min)
+        if len(spec.camera_shapes) != len(spec.camera_keys):
+            raise ValueError(f"spec names {len(spec.camera_keys)} cameras but "
+                             f"{len(spec.camera_shapes)} shapes")
+        # one encoder per camera, in spec.camera_keys' order (Diffusion Policy's default:
+        # cameras that see different things do not share weights)
+        self.camera_encoders = nn.ModuleList(
+            make_image_encoder(config.encoder, config.pool) for _ in spec.camera_keys)
+        self.crops = []
+        for shape in spec.camera_shapes:
+            h, w = config.image_size or shape
+            self.crops.append((max(8, int(round(h * config.crop))),
+                               max(8, int(round(w * config.crop)))))
+        feature_dim = sum(e.out_dim for e in self.camera_encoders) + len(spec.state_min)
         self.tactile_encoder = None
         if spec.tactile_modality == "tacff":
             self.tactile_encoder = ForceFieldEncoder(pool=config.force_field_pool,
@@ -160,7 +174,7 @@ class DiffusionPolicy(nn.Module):
         """Keys the policy reads from an observation (the source's tactile key included;
         with relative position actions the commanded position, which the runner turns
         predicted positions into moves from)."""
-        keys = (self.spec.camera_key, *self.spec.state_keys, *self.tactile.reads)
+        keys = (*self.spec.camera_keys, *self.spec.state_keys, *self.tactile.reads)
         if self.config.position_actions == "relative" and TARGET_KEY not in keys:
             keys += (TARGET_KEY,)
         return keys
@@ -174,13 +188,14 @@ class DiffusionPolicy(nn.Module):
         """
         device = self.state_min.device
         obs = {k: v.to(device) for k, v in strip_tactile(obs, self.tactile.reads).items()}
-        camera = obs[self.spec.camera_key]
-        b, t = camera.shape[:2]
-        camera = camera.reshape(b * t, *camera.shape[2:])
-        if self.config.image_size and tuple(camera.shape[1:3]) != tuple(self.config.image_size):
-            camera = resize_camera(camera, self.config.image_size)
-        images = crop_images(uint8_to_unit(camera), self.crop, train=train, generator=generator)
-        features = [self.vision_encoder(images)]
+        b, t = obs[self.spec.camera_keys[0]].shape[:2]
+        features = []
+        for key, encoder, crop in zip(self.spec.camera_keys, self.camera_encoders, self.crops):
+            camera = obs[key].reshape(b * t, *obs[key].shape[2:])
+            if self.config.image_size and tuple(camera.shape[1:3]) != tuple(self.config.image_size):
+                camera = resize_camera(camera, self.config.image_size)
+            images = crop_images(uint8_to_unit(camera), crop, train=train, generator=generator)
+            features.append(encoder(images))
         given = self.tactile(obs, generator)
         if given is not None:
             tactile = given.reshape(b * t, *given.shape[2:])
@@ -259,7 +274,7 @@ def widened_range(low: np.ndarray, high: np.ndarray, min_range: np.ndarray | flo
     return centre - half, centre + half
 
 
-def fit_policy_spec(task: str, camera_key: str, state_keys: tuple[str, ...],
+def fit_policy_spec(task: str, camera_keys: tuple[str, ...], state_keys: tuple[str, ...],
                     frames: dict[str, np.ndarray], modality: str | None,
                     tactile: np.ndarray | None, actions: np.ndarray | None = None,
                     relative_positions: bool = False,
@@ -291,8 +306,8 @@ def fit_policy_spec(task: str, camera_key: str, state_keys: tuple[str, ...],
             mean = tuple(float(v) for v in flat_t.mean(0))
             std = tuple(float(v) for v in np.maximum(flat_t.std(0), 1e-6))
     return PolicySpec(
-        task=task, camera_key=camera_key,
-        camera_shape=tuple(int(v) for v in frames[camera_key].shape[1:3]),
+        task=task, camera_keys=tuple(camera_keys),
+        camera_shapes=tuple(tuple(int(v) for v in frames[key].shape[1:3]) for key in camera_keys),
         state_keys=tuple(state_keys), state_min=tuple(map(float, s_min)),
         state_max=tuple(map(float, s_max)), action_dim=int(actions.shape[1]),
         action_min=tuple(map(float, a_min)), action_max=tuple(map(float, a_max)),

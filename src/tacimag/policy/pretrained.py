@@ -12,6 +12,7 @@ both checked at load (``tacimag.models.checkpoint``).
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 from tacimag.checksum import file_sha256
@@ -76,6 +77,9 @@ def run_imagination(run_dir: str | Path, meta: dict) -> Path | None:
     return Path(imagination["path"])
 
 
+OLD_CAMERA_ENCODER = re.compile(r"^vision_encoder\.")
+
+
 def policy_checkpoints(run_dir: str | Path) -> list[Path]:
     """Weights files of the kept checkpoints, oldest first."""
     return sorted(Path(run_dir).glob("checkpoints/step_*/policy.safetensors"))
@@ -94,5 +98,8 @@ def load_policy(run_dir: str | Path, weights: str | Path | None = None) -> Diffu
     source = make_tactile_source(config, str(imagination) if imagination else None)
     policy = DiffusionPolicy(config, spec, source)
     path = Path(weights) if weights else run_dir / "policy.safetensors"
-    load_module_state(policy, read_tensors(path), "", str(path))
+    tensors = read_tensors(path)
+    # saved when a policy read one camera, through ``vision_encoder``
+    tensors = {OLD_CAMERA_ENCODER.sub("camera_encoders.0.", k): v for k, v in tensors.items()}
+    load_module_state(policy, tensors, "", str(path))
     return policy.eval().requires_grad_(False)

@@ -77,7 +77,8 @@ def observation_spec(policy: DiffusionPolicy) -> dict[str, ArraySpec]:
     reads no tactile key.
     """
     spec = policy.spec
-    out = {spec.camera_key: ArraySpec((*spec.camera_shape, 3), "uint8", "RGB, 0-255")}
+    out = {key: ArraySpec((*shape, 3), "uint8", "RGB, 0-255")
+           for key, shape in zip(spec.camera_keys, spec.camera_shapes)}
     for key in spec.state_keys:
         if key not in STATE_CONTRACT:
             raise ValueError(f"the run reads proprioception key {key!r}, which the "

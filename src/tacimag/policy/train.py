@@ -29,7 +29,7 @@ from tacimag.policy.tactile import IMAGINED_KEY, PrecomputedImagination
 from tacimag.progress import ProgressBar
 
 
-def check_imagination_matches(source, store: EpisodeStore, camera: str) -> None:
+def check_imagination_matches(source, store: EpisodeStore) -> None:
     model = source.model
     spec = model.spec
     if spec.task != store.attrs.get("task", spec.task):
@@ -67,18 +67,19 @@ def train_policy(data: str, out: str, config: PolicyConfig, imagination: str | N
     check_run_folder(out_dir, identity)
 
     store = EpisodeStore.open(data)
-    camera = config.camera or f"rgb_{store.attrs.get('camera', 'wrist')}"
-    if camera not in store.keys():
-        raise DatasetError(data, f"has no camera key {camera!r}")
+    cameras = config.cameras or (f"rgb_{store.attrs.get('camera', 'wrist')}",)
+    for camera in cameras:
+        if camera not in store.keys():
+            raise DatasetError(data, f"has no camera key {camera!r}")
     keys_state = state_keys(store)
     source = make_tactile_source(config, imagination)
     if config.source == "imagined":
-        check_imagination_matches(source, store, camera)
+        check_imagination_matches(source, store)
     tactile_key = DATASET_KEY[config.modality] if config.modality else None
     if config.source == "real" and tactile_key not in store.keys():
         raise DatasetError(data, f"has no {tactile_key!r} for --tactile {config.tactile}")
     # the keys the policy's encoders and its tactile source read
-    obs_keys = [camera, *keys_state, *source.reads]
+    obs_keys = [*cameras, *keys_state, *source.reads]
     if config.source == "imagined":
         obs_keys += [k for k in source.model.required_keys if k not in obs_keys]
 
@@ -123,7 +124,7 @@ def train_policy(data: str, out: str, config: PolicyConfig, imagination: str | N
                                              progress=bar.update)
             bar.close()
             data_arrays[IMAGINED_KEY] = imagined
-            obs_keys = [camera, *keys_state, IMAGINED_KEY]
+            obs_keys = [*cameras, *keys_state, IMAGINED_KEY]
             training_source = PrecomputedImagination(config.modality)
             tactile_values = imagined[train_rows].reshape(-1, *imagined.shape[2:])
         else:
@@ -131,15 +132,16 @@ def train_policy(data: str, out: str, config: PolicyConfig, imagination: str | N
                       for k in source.model.required_keys}
             tactile_values = source({k: v[:, None] for k, v in sample.items()},
                                     torch.Generator().manual_seed(config.seed))[:, 0].numpy()
-    spec = fit_policy_spec(store.attrs.get("task", "unknown"), camera, keys_state, fit_frames,
+    spec = fit_policy_spec(store.attrs.get("task", "unknown"), cameras, keys_state, fit_frames,
                            config.modality, tactile_values, actions=label_values,
                            relative_positions=relative, relative_turns=turning)
     torch.manual_seed(config.seed)  # the initial weights: the same seed, the same run
     policy = DiffusionPolicy(config, spec, training_source)
 
-    if config.image_size and tuple(data_arrays[camera].shape[1:3]) != tuple(config.image_size):
-        # once, not in every batch: ~15-20% of a vision step at batch 64 (BENCHMARKS.md)
-        data_arrays[camera] = _resized(data_arrays[camera], config.image_size)
+    for camera in cameras:
+        if config.image_size and tuple(data_arrays[camera].shape[1:3]) != tuple(config.image_size):
+            # once, not in every batch: ~15-20% of a vision step at batch 64 (BENCHMARKS.md)
+            data_arrays[camera] = _resized(data_arrays[camera], config.image_size)
     train_sampler = SequenceSampler(data_arrays, episode_ends, obs_keys, n_obs=config.n_obs_steps,
                                     horizon=config.horizon, episodes=train_ids)
     val_sampler = (SequenceSampler(data_arrays, episode_ends, obs_keys, n_obs=config.n_obs_steps,
