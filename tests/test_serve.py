@@ -187,6 +187,43 @@ def test_remote_policy_drives_the_simulator_with_the_in_process_actions(runs):
         other.close()
 
 
+
+def test_with_uncertainty_the_reply_carries_the_imagination_summary_and_the_same_actions(runs):
+    """--with-uncertainty K: each act reply holds K imagined samples' summary of the
+    newest frame at the last query, as an in-process runner computes it; the actions
+    are those of a server without it (the samples have a generator of their own)."""
+    env = make("pih")
+    local = PolicyRunner.load(runs["ff_imag"], seed=5, uncertainty_samples=4)
+    plain = PolicyRunner.load(runs["ff_imag"], seed=5)
+    with PolicyServer.from_run(runs["ff_imag"], ServeConfig(port=0, uncertainty_samples=4)
+                               ) as server:
+        remote = RemotePolicy(server.start(), seed=5)
+        assert remote.info["uncertainty_samples"] == 4
+        obs, _ = env.reset(seed=12)
+        summaries = []
+        for _ in range(9):  # queries at steps 0 and 8
+            action = remote.act(obs)
+            np.testing.assert_array_equal(action, local.act(obs))
+            np.testing.assert_array_equal(action, plain.act(obs))
+            got, want = remote.last_uncertainty, local.last_uncertainty
+            assert got["samples"] == 4
+            assert got["contact_probability"] == want["contact_probability"]
+            assert got["spread"] == want["spread"]
+            np.testing.assert_array_equal(got["mean"], want["mean"])
+            summaries.append(got)
+            obs, *_ = env.step(action)
+        remote.close()
+    first = summaries[0]
+    assert 0.0 <= first["contact_probability"] <= 1.0 and first["spread"] >= 0.0
+    assert first["mean"].shape == (10, 14, 3) and first["mean"].dtype == np.float32
+    # between queries the reply repeats the last query's summary; a query renews it
+    assert summaries[7]["spread"] == first["spread"]
+    assert summaries[8]["spread"] != first["spread"]
+    assert plain.last_uncertainty is None
+    with pytest.raises(ValueError, match="needs an \\*_imag run"):
+        PolicyRunner.load(runs["vision"], uncertainty_samples=4)
+
+
 # ------------------------------------------------------------------ malformed input
 def malformed(rng: np.random.Generator, good: dict, limit: int) -> tuple[str, object]:
     """One seeded malformed request: (what it is, the frame: bytes, or str for a text frame)."""
@@ -354,6 +391,9 @@ def test_cli_refusals_are_one_line(runs, tmp_path, capsys, monkeypatch):
         (["serve", "--run", str(runs["vision"]), "--host", "0.0.0.0"], "not a loopback"),
         (["serve", "--run", str(tmp_path / "nothing")], "no such policy run folder"),
         (["serve", "--run", str(runs["vision"]), "--port", "70000"], "--port"),
+        (["serve", "--run", str(runs["vision"]), "--with-uncertainty"], "needs an *_imag run"),
+        (["serve", "--run", str(runs["ff_imag"]), "--with-uncertainty", "-1"],
+         "--with-uncertainty"),
     ):
         assert main(argv) == 2
         err = capsys.readouterr().err.strip()

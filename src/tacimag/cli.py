@@ -444,7 +444,8 @@ def cmd_serve(args) -> int:
 
     token = args.token if args.token is not None else os.environ.get(TOKEN_ENV) or None
     config = ServeConfig(host=args.host, port=args.port, token=token,
-                         max_frame_bytes=args.max_frame_bytes, max_sessions=args.max_sessions)
+                         max_frame_bytes=args.max_frame_bytes, max_sessions=args.max_sessions,
+                         uncertainty_samples=args.with_uncertainty)
     config.validate()  # before the run is loaded
     server = PolicyServer.from_run(args.run, config, weights=args.weights)
     logging.basicConfig(format="%(asctime)s %(message)s", level=logging.WARNING)
@@ -631,6 +632,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-frame-bytes", type=int,
                    help="largest request accepted (default: twice an observation, + 64 KiB)")
     p.add_argument("--max-sessions", type=int, default=16, help="clients served at once")
+    p.add_argument("--with-uncertainty", type=int, nargs="?", const=8, default=0, metavar="K",
+                   help="*_imag runs: every reply also carries the imagination's contact "
+                        "probability and spread from K samples (default K: 8)")
     p.set_defaults(func=cmd_serve)
 
     p = sub.add_parser("bench", help="benchmarks")

@@ -62,6 +62,8 @@ class RemotePolicy:
         self.keys = tuple(self.info["observation"])
         self.seed = seed
         self.last_chunk: np.ndarray | None = None  # (k, A): the action acted on and those queued
+        # a server started --with-uncertainty: the imagination summary at the last query
+        self.last_uncertainty: dict | None = None
         self.reset(seed)
 
     def request(self, kind: str, **fields) -> dict:
@@ -92,6 +94,7 @@ class RemotePolicy:
         """A new episode: the server empties this session's history and queue."""
         self.seed = self.request("reset", seed=seed)["seed"]
         self.last_chunk = None
+        self.last_uncertainty = None
 
     def act(self, obs: dict) -> np.ndarray:
         """One control step: ``obs`` (the contract's keys, per step) -> (A,) float32 action."""
@@ -102,6 +105,7 @@ class RemotePolicy:
                 sent[key] = value.astype(np.float32) if value.dtype.kind == "f" else value
         reply = self.request("act", obs=sent)
         self.last_chunk = reply["chunk"]
+        self.last_uncertainty = reply.get("imagination")
         return reply["action"]
 
     def close(self) -> None:

@@ -11,6 +11,12 @@ observations (the first one repeated at the start of an episode), predicts
 ``n_action_steps``; each ``act`` pops one (a ``relative`` policy's commanded
 position becomes the env's move from the target observed at that step).
 
+Imagination uncertainty (``*_imag`` runs, ``uncertainty_samples=K``): at each
+query the runner also draws K imagined samples of the newest frame, with a
+generator of its own (the actions stay those of a runner without it), and keeps
+their summary in :attr:`PolicyRunner.last_uncertainty`: the TacFF contact
+probability and the spread, a sign that the imagined touch is a guess.
+
 Several runners may share one policy (the policy server keeps one runner per
 client session): each has its own history, queue and generator, and
 ``model_lock`` (any context manager; none by default) serialises their model
@@ -27,6 +33,7 @@ import numpy as np
 import torch
 
 from tacimag.data.frames import TARGET_KEY
+from tacimag.models.validation import check_int
 from tacimag.policy.actions import (
     QUAT_KEY,
     chunk_to_deltas,
@@ -39,20 +46,29 @@ from tacimag.policy.model import DiffusionPolicy
 from tacimag.policy.pretrained import load_policy
 from tacimag.policy.tactile import strip_tactile
 
+UNCERTAINTY_SEED = 7919  # offset of the uncertainty generator's seed from the runner's
+
 
 class PolicyRunner:
     def __init__(self, policy: DiffusionPolicy, seed: int = 0,
-                 model_lock: AbstractContextManager | None = None):
+                 model_lock: AbstractContextManager | None = None,
+                 uncertainty_samples: int = 0):
         self.policy = policy.eval()
         self.seed = seed
         self.model_lock = model_lock if model_lock is not None else nullcontext()
         self.keys = policy.observation_keys
+        check_int("uncertainty_samples", uncertainty_samples, 0)
+        if uncertainty_samples and policy.config.source != "imagined":
+            raise ValueError(f"imagination uncertainty needs an *_imag run; this one is "
+                             f"{policy.config.tactile!r}")
+        self.uncertainty_samples = uncertainty_samples
         self.reset()
 
     @classmethod
-    def load(cls, run_dir: str | Path, weights: str | Path | None = None, seed: int = 0
-             ) -> PolicyRunner:
-        return cls(load_policy(run_dir, weights), seed=seed)
+    def load(cls, run_dir: str | Path, weights: str | Path | None = None, seed: int = 0,
+             uncertainty_samples: int = 0) -> PolicyRunner:
+        return cls(load_policy(run_dir, weights), seed=seed,
+                   uncertainty_samples=uncertainty_samples)
 
     def reset(self, seed: int | None = None) -> None:
         if seed is not None:
@@ -60,6 +76,9 @@ class PolicyRunner:
         self.history: deque = deque(maxlen=self.policy.config.n_obs_steps)
         self.queue: deque = deque()
         self.generator = torch.Generator().manual_seed(self.seed)
+        # its own stream, so that asking for uncertainty never changes the actions
+        self.uncertainty_generator = torch.Generator().manual_seed(self.seed + UNCERTAINTY_SEED)
+        self.last_uncertainty: dict | None = None  # see imagination_uncertainty
         self.last_tactile = None  # what the policy saw at its last query (for videos)
         self.last_position = None  # a relative policy's last commanded position (m)
         self.last_orientation = None  # ... and orientation (rotation vector, rad)
@@ -89,7 +108,29 @@ class PolicyRunner:
                                                        return_tactile=True)
         if tactile is not None:
             self.last_tactile = tactile[0, -1].numpy()
+        if self.uncertainty_samples:
+            self.last_uncertainty = self.imagination_uncertainty()
         return actions[0].numpy().astype(np.float32)
+
+    def imagination_uncertainty(self) -> dict:
+        """K imagined samples of the newest observed frame, summarised.
+
+        Returns ``contact_probability`` (float in [0, 1], the share of samples whose
+        total normal force is above the contact threshold; TacFF only, else None),
+        ``spread`` (float: the per-cell standard deviation over the samples,
+        averaged over the frame; newtons for TacFF, grey levels for TacRGB),
+        ``mean`` (the mean sample, the tactile shape, float32) and ``samples`` (K).
+        """
+        model = self.policy.tactile.model
+        newest = {k: np.array(self.history[-1][k])[None] for k in model.required_keys}  # writable
+        with torch.no_grad():
+            drawn = model.imagine(newest, num_steps=self.policy.tactile.num_steps,
+                                  generator=self.uncertainty_generator,
+                                  samples=self.uncertainty_samples)
+        probability = drawn.contact_probability
+        return {"contact_probability": None if probability is None else float(probability[0]),
+                "spread": float(drawn.frame_spread[0]), "mean": drawn.mean[0],
+                "samples": self.uncertainty_samples}
 
     def act(self, obs: dict) -> np.ndarray:
         self._observe(obs)

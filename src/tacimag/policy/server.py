@@ -134,6 +134,9 @@ class ServeConfig:
         mandatory for a non-loopback host.
     max_frame_bytes: the largest frame accepted (None: :func:`default_frame_limit`).
     max_sessions: connections served at once; one more is told the server is full.
+    uncertainty_samples: K > 0 (``*_imag`` runs only): every ``act`` reply also
+        carries ``imagination``, the summary of K imagined samples of the newest
+        frame at the session's last query (``PolicyRunner.imagination_uncertainty``).
     """
 
     host: str = "127.0.0.1"
@@ -141,6 +144,7 @@ class ServeConfig:
     token: str | None = None
     max_frame_bytes: int | None = None
     max_sessions: int = 16
+    uncertainty_samples: int = 0
 
     def validate(self) -> None:
         if type(self.port) is not int or not 0 <= self.port <= 65535:
@@ -154,6 +158,9 @@ class ServeConfig:
             raise ValueError(f"max_frame_bytes must be >= 1024, got {self.max_frame_bytes}")
         if self.max_sessions < 1:
             raise ValueError(f"max_sessions must be >= 1, got {self.max_sessions}")
+        if type(self.uncertainty_samples) is not int or self.uncertainty_samples < 0:
+            raise ValueError(f"--with-uncertainty takes a number of samples >= 1, got "
+                             f"{self.uncertainty_samples!r}")
 
 
 class PolicyServer:
@@ -170,6 +177,9 @@ class PolicyServer:
         self.config.validate()
         self.policy = policy.eval()
         self.run = run
+        if self.config.uncertainty_samples and policy.config.source != "imagined":
+            raise ValueError(f"--with-uncertainty needs an *_imag run; {run or 'this run'} is "
+                             f"{policy.config.tactile!r}")
         self.spec = observation_spec(policy)
         self.max_frame_bytes = self.config.max_frame_bytes or default_frame_limit(self.spec)
         self._model_lock = threading.Lock()
@@ -193,10 +203,12 @@ class PolicyServer:
                 "horizon": policy.config.horizon,
                 "n_action_steps": policy.config.n_action_steps,
                 "tactile": policy.config.tactile, "task": policy.spec.task,
-                "run": self.run, "max_frame_bytes": self.max_frame_bytes}
+                "run": self.run, "max_frame_bytes": self.max_frame_bytes,
+                "uncertainty_samples": self.config.uncertainty_samples}
 
     def new_session(self, seed: int = 0) -> PolicyRunner:
-        return PolicyRunner(self.policy, seed=seed, model_lock=self._model_lock)
+        return PolicyRunner(self.policy, seed=seed, model_lock=self._model_lock,
+                            uncertainty_samples=self.config.uncertainty_samples)
 
     def handle(self, session: PolicyRunner, frame: bytes | str) -> bytes:
         """One request frame -> its reply frame. Never raises: failures become ``error``."""
@@ -219,6 +231,8 @@ class PolicyServer:
                 rest = session.queued_actions()
                 reply = {"action": action.astype(np.float32), "queried": queried,
                          "chunk": np.concatenate([action[None].astype(np.float32), rest])}
+                if session.last_uncertainty is not None:
+                    reply["imagination"] = session.last_uncertainty
         except ProtocolError as exc:
             reply = {"error": str(exc)}
         except Exception as exc:  # noqa: BLE001 - the model failed: the client is told, we serve on
