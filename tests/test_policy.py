@@ -372,3 +372,20 @@ def test_a_run_saved_with_one_camera_under_the_old_names_loads(runs, tmp_path):
     obs, _ = env.reset(seed=3)
     np.testing.assert_array_equal(PolicyRunner.load(runs["ff_real"], seed=1).act(obs),
                                   PolicyRunner.load(old, seed=1).act(obs))
+
+
+def test_a_policy_reads_only_the_proprioception_it_was_given(world, tmp_path):
+    run = train_policy(world["data"], str(tmp_path / "no-quat"),
+                       tiny_policy("vision", state_keys=("ee_pos", "ee_target_pos")),
+                       progress=False)
+    runner = PolicyRunner.load(run)
+    assert runner.policy.spec.state_keys == ("ee_pos", "ee_target_pos")
+    assert "ee_quat" not in runner.keys and len(runner.policy.spec.state_min) == 6
+    env = make("pih")
+    obs, _ = env.reset(seed=1)
+    del obs["ee_quat"]  # nothing it reads is missing
+    assert np.all(np.isfinite(runner.act(obs)))
+    with pytest.raises(ValueError, match="state_keys must include it"):
+        tiny_policy("vision", state_keys=("ee_pos",), rotation_actions="relative").validate()
+    with pytest.raises(ValueError, match="state_keys must include it"):
+        tiny_policy("vision", state_keys=("ee_quat", "ee_target_pos")).validate()

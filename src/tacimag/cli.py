@@ -407,6 +407,8 @@ def cmd_train_policy(args) -> int:
     overrides = {k: v for k, v in (("steps", args.steps), ("seed", args.seed),
                                    ("batch_size", args.batch_size),
                                    ("cameras", tuple(args.camera) if args.camera else None),
+                                   ("state_keys",
+                                    tuple(args.state_keys) if args.state_keys else None),
                                    ("checkpoint_every", args.checkpoint_every),
                                    ("position_actions", args.position_actions),
                                    ("rotation_actions", args.rotation_actions))
@@ -603,6 +605,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--camera", nargs="+", metavar="KEY",
                    help="camera key(s) the policy reads, each through its own encoder, e.g. "
                         "--camera rgb_wrist rgb_front (default: the task's camera)")
+    p.add_argument("--state-keys", nargs="+", metavar="KEY",
+                   help="proprioception keys the policy reads, e.g. --state-keys ee_pos "
+                        "ee_target_pos (default: every one the data has)")
     p.add_argument("--checkpoint-every", type=int, help="steps between kept checkpoints")
     p.add_argument("--position-actions", choices=["delta", "relative"],
                    help="predict the env's position moves (delta) or the commanded positions "

@@ -39,6 +39,13 @@ class PolicyConfig:
             real tasks read a wrist and a scene camera together; on the
             insertion tasks the front camera tells the correction's direction
             to 7-9 degrees where the wrist tells it to 21-28 (docs/tasks.md).
+        state_keys: the proprioception keys the policy reads (None: every one the
+            store has, ``data.frames.state_keys``). Relative position actions need
+            ``ee_pos``, relative rotations ``ee_quat``. Leaving ``ee_quat`` out
+            makes a policy read its turn from the cameras: with it, a policy can
+            copy the turn under way from the orientation it observes (in every
+            demonstration the yaw moves one way from 0), and learns the
+            direction from the image only at each episode's first step.
         encoder: ``small`` (CPU) or ``resnet18`` (GroupNorm), for each camera
             and, for TacRGB, the tactile image (the same architecture for real
             and imagined TacRGB).
@@ -99,6 +106,7 @@ class PolicyConfig:
 
     tactile: str = "vision"
     cameras: tuple[str, ...] | None = None
+    state_keys: tuple[str, ...] | None = None
     encoder: str = "small"
     pool: str = "spatial_softmax"
     image_size: tuple[int, int] | None = (64, 64)
@@ -175,6 +183,17 @@ class PolicyConfig:
                 not self.cameras or len(set(self.cameras)) != len(self.cameras)
                 or not all(isinstance(c, str) and c for c in self.cameras)):
             raise ValueError(f"cameras must be distinct camera keys, got {self.cameras!r}")
+        if self.state_keys is not None:
+            if len(set(self.state_keys)) != len(self.state_keys) or not all(
+                    isinstance(k, str) and k for k in self.state_keys):
+                raise ValueError(f"state_keys must be distinct keys, got {self.state_keys!r}")
+            needed = {"ee_pos": self.position_actions == "relative",
+                      "ee_quat": self.rotation_actions == "relative"}
+            for key, needs in needed.items():
+                if needs and key not in self.state_keys:
+                    kind = "position" if key == "ee_pos" else "rotation"
+                    raise ValueError(f"relative {kind} actions are relative to the observed "
+                                     f"{key}: state_keys must include it")
         check_float("crop", self.crop, above=0.0, at_most=1.0)
         if self.image_size is not None:
             check_ints("image_size", self.image_size, length=2)
@@ -222,4 +241,4 @@ class PolicyConfig:
             camera = data.pop("camera")
             data["cameras"] = None if camera is None else [camera]
         return config_from_dict(cls, data, ("down_dims", "tactile_image_size", "image_size",
-                                            "cameras"))
+                                            "cameras", "state_keys"))

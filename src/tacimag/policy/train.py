@@ -71,7 +71,10 @@ def train_policy(data: str, out: str, config: PolicyConfig, imagination: str | N
     for camera in cameras:
         if camera not in store.keys():
             raise DatasetError(data, f"has no camera key {camera!r}")
-    keys_state = state_keys(store)
+    keys_state = config.state_keys or state_keys(store)
+    for key in keys_state:
+        if key not in store.keys():
+            raise DatasetError(data, f"has no proprioception key {key!r}")
     source = make_tactile_source(config, imagination)
     if config.source == "imagined":
         check_imagination_matches(source, store)
@@ -85,14 +88,17 @@ def train_policy(data: str, out: str, config: PolicyConfig, imagination: str | N
 
     relative = config.position_actions == "relative"
     turning = config.rotation_actions == "relative"
-    if relative and TARGET_KEY not in keys_state:
+    if relative and TARGET_KEY not in store.keys():
         raise DatasetError(data, f"has no {TARGET_KEY!r} (the commanded position), which "
                                  "position_actions='relative' learns from; train it with "
                                  "--position-actions delta")
 
     train_ids, val_ids = split_episodes(len(store), config.val_fraction, config.seed)
     all_ids = list(range(len(store)))
-    frames = load_frames(store, [*obs_keys, "action"], all_ids)
+    # the TCP's pose builds the labels even where the policy does not observe it
+    label_keys = [k for k in (TCP_KEY, QUAT_KEY, TARGET_KEY) if k not in obs_keys
+                  and (k != TARGET_KEY or relative)]
+    frames = load_frames(store, [*obs_keys, *label_keys, "action"], all_ids)
     episode_ends = np.cumsum([np.sum(frames["episode"] == i) for i in all_ids])
     label_values = None
     if relative or turning:
