@@ -87,16 +87,18 @@ def test_a_relative_policy_learns_positions_and_acts_in_env_moves(store, tmp_pat
     env.close()
 
 
-def test_relative_actions_need_the_commanded_position(store, tmp_path, monkeypatch):
-    import tacimag.policy.train as train_module
-
+def test_relative_actions_need_the_commanded_position(store, tmp_path):
     # a store without ee_target_pos (written before it was observed, or imported)
-    real = train_module.state_keys
-    monkeypatch.setattr(train_module, "state_keys",
-                        lambda s: tuple(k for k in real(s) if k != TARGET_KEY))
+    source = EpisodeStore.open(store)
+    path = tmp_path / "no-target.zarr"
+    old = EpisodeStore.create(path, {k: v for k, v in source.attrs.items()
+                                     if k in ("task", "camera", "action_dim", "control_hz")})
+    for i in range(len(source)):
+        episode = source.episode(i)
+        old.add_episode({k: v for k, v in episode.items() if k != TARGET_KEY})
     config = PolicyConfig.quick("vision", position_actions="relative", steps=2)
     with pytest.raises(DatasetError, match="position_actions=.relative. learns from"):
-        train_policy(store, str(tmp_path / "run"), config, progress=False)
+        train_policy(str(path), str(tmp_path / "run"), config, progress=False)
     assert not (tmp_path / "run" / "policy.safetensors").exists()
 
 
