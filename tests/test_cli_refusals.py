@@ -122,6 +122,31 @@ def test_evaluate_refuses_bad_numbers(tmp_path, capsys, extra, expected):
     assert not (run / "eval").exists()
 
 
+@pytest.mark.skipif(__import__("torch").cuda.is_available(), reason="this machine has a GPU")
+@pytest.mark.parametrize("command", ["train-imagination", "train-policy", "evaluate"])
+def test_device_cuda_without_a_gpu_is_refused_before_any_work(tmp_path, capsys, data, command):
+    run = tmp_path / "run"
+    argv = {"train-imagination": ["--data", str(data), "--modality", "tacff", "--out", str(run)],
+            "train-policy": ["--data", str(data), "--tactile", "vision", "--out", str(run)],
+            "evaluate": ["--run", str(run)]}[command]
+    if command == "evaluate":
+        run.mkdir()
+        (run / "config.json").write_text('{"kind": "tacimag.policy"}')
+    refused(capsys, [command, *argv, "--device", "cuda"], "torch sees no CUDA device",
+            tmp_path, data)
+    assert command == "evaluate" or not run.exists()
+
+
+def test_resolve_device_names():
+    from tacimag.models.training import resolve_device
+
+    assert resolve_device("cpu").type == "cpu"
+    assert resolve_device("auto").type == ("cuda" if __import__("torch").cuda.is_available()
+                                           else "cpu")
+    with pytest.raises(ValueError, match="--device must be one of auto, cpu, cuda"):
+        resolve_device("tpu")
+
+
 @pytest.mark.parametrize("extra, expected", [
     (["--episodes", "0"], "episodes must be >= 1, got 0"),
     (["--episodes", "2", "--workers", "0"], "workers must be >= 1, got 0"),

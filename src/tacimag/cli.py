@@ -247,7 +247,7 @@ def cmd_train_imagination(args) -> int:
         overrides["checkpoint_every"] = overrides["val_every"] = args.checkpoint_every
     config = ImaginationConfig.preset(args.preset, args.modality, **overrides)
     config.validate()
-    out = train_imagination(args.data, args.out, config)
+    out = train_imagination(args.data, args.out, config, device=args.device)
     print(f"imagination model: {out}")
     return 0
 
@@ -421,7 +421,8 @@ def cmd_train_policy(args) -> int:
         from tacimag.imagination.pretrained import check_model_folder
 
         check_model_folder(args.imagination, "--imagination ")
-    out = train_policy(args.data, args.out, config, imagination=args.imagination)
+    out = train_policy(args.data, args.out, config, imagination=args.imagination,
+                       device=args.device)
     print(f"policy run: {out}")
     return 0
 
@@ -430,7 +431,7 @@ def cmd_evaluate(args) -> int:
     from tacimag.evaluation.rollout import evaluate_policy, format_eval
 
     report = evaluate_policy(args.run, checkpoints=args.checkpoints, inits=args.inits,
-                             workers=args.workers, videos=args.videos)
+                             workers=args.workers, videos=args.videos, device=args.device)
     if args.json:
         print(json.dumps({k: v for k, v in report.items() if k != "rollouts"}, indent=2))
     else:
@@ -464,6 +465,12 @@ def cmd_serve(args) -> int:
     except KeyboardInterrupt:
         print("stopped", flush=True)
     return 0
+
+
+def add_device_argument(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--device", default="auto", choices=["auto", "cpu", "cuda"],
+                   help="where the models run: auto (a GPU when torch sees one, else the "
+                        "CPU), cpu or cuda")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -558,6 +565,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--prediction-type", choices=["epsilon", "sample"])
     p.add_argument("--checkpoint-every", type=int,
                    help="steps between checkpoints, which a rerun resumes from")
+    add_device_argument(p)
     p.set_defaults(func=cmd_train_imagination)
 
     p = sub.add_parser("eval-imagination", help="imagination fidelity on held-out episodes")
@@ -615,6 +623,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rotation-actions", choices=["delta", "relative"],
                    help="predict the env's turns (delta) or the commanded orientations "
                         "relative to the TCP's (relative)")
+    add_device_argument(p)
     p.set_defaults(func=cmd_train_policy)
 
     p = sub.add_parser("evaluate", help="closed-loop rollouts of a policy run's last checkpoints")
@@ -624,6 +633,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--videos", type=int, default=2)
     p.add_argument("--json", action="store_true")
+    add_device_argument(p)
     p.set_defaults(func=cmd_evaluate)
 
     p = sub.add_parser("serve", help="serve a policy run over websockets (msgpack) to a robot")

@@ -70,13 +70,14 @@ def rollout(runner, env, init_seed: int, record: bool = False) -> dict:
             "milestones": milestones, "frames": frames}
 
 
-def _init_worker(run_dir: str, task: str, preset: str, sim_overrides: dict) -> None:
+def _init_worker(run_dir: str, task: str, preset: str, sim_overrides: dict,
+                 device: str = "cpu") -> None:
     import torch
 
     import tacimag.sim as sim
 
     torch.set_num_threads(1)  # one process per core
-    _worker_state.update(run_dir=run_dir, runners={},
+    _worker_state.update(run_dir=run_dir, runners={}, device=device,
                          env=sim.make(task, preset=preset, **sim_overrides))
 
 
@@ -86,18 +87,21 @@ def _worker_rollout(job: tuple[str, int, bool]) -> dict:
     weights, init_seed, record = job
     runners = _worker_state["runners"]
     if weights not in runners:
-        runners[weights] = PolicyRunner.load(_worker_state["run_dir"], weights)
+        runners[weights] = PolicyRunner.load(_worker_state["run_dir"], weights,
+                                             device=_worker_state["device"])
     result = rollout(runners[weights], _worker_state["env"], init_seed, record)
     result["checkpoint"] = Path(weights).parent.name
     return result
 
 
 def evaluate_policy(run_dir: str, checkpoints: int = 10, inits: int = 50, workers: int = 2,
-                    videos: int = 2, out: str | None = None, progress: bool = True) -> dict:
+                    videos: int = 2, out: str | None = None, progress: bool = True,
+                    device: str = "auto") -> dict:
     from tacimag.checksum import sealed
     from tacimag.data.store import EpisodeStore
     from tacimag.evaluation.video import write_frames
     from tacimag.models.checkpoint import CheckpointError, write_json
+    from tacimag.models.training import resolve_device
     from tacimag.models.validation import check_int
     from tacimag.policy.pretrained import policy_checkpoints, read_policy_config
     from tacimag.progress import ProgressBar
@@ -106,6 +110,7 @@ def evaluate_policy(run_dir: str, checkpoints: int = 10, inits: int = 50, worker
     for name, value, least in (("checkpoints", checkpoints, 1), ("inits", inits, 1),
                                ("workers", workers, 1), ("videos", videos, 0)):
         check_int(name, value, least)
+    resolve_device(device)  # here, not in every worker
     meta = read_policy_config(run_dir)
     kept = policy_checkpoints(run_dir)
     if not kept:
@@ -129,7 +134,7 @@ def evaluate_policy(run_dir: str, checkpoints: int = 10, inits: int = 50, worker
     results = []
     ctx = mp.get_context("spawn")
     with ctx.Pool(max(1, workers), initializer=_init_worker,
-                  initargs=(str(run_dir), task, "quick", overrides)) as pool:
+                  initargs=(str(run_dir), task, "quick", overrides, device)) as pool:
         for result in ProgressBar(pool.imap(_worker_rollout, jobs), total=len(jobs),
                            desc=f"evaluate {meta['tactile']}", disable=not progress, unit="ep"):
             results.append(result)

@@ -19,7 +19,7 @@ from tacimag.data.store import DatasetError, EpisodeStore
 from tacimag.imagination.config import DATASET_KEY, ImaginationConfig
 from tacimag.imagination.model import TactileImagination, fit_spec
 from tacimag.imagination.pretrained import save_pretrained
-from tacimag.models.training import TrainSettings, check_run_folder, run_training
+from tacimag.models.training import TrainSettings, check_run_folder, resolve_device, run_training
 
 
 def sensor_background(store: EpisodeStore, tactile: np.ndarray) -> np.ndarray:
@@ -92,10 +92,12 @@ def validation_loss(model: TactileImagination, frames: dict[str, torch.Tensor], 
     return sum(losses) / len(index)
 
 
-def train_imagination(data: str, out: str, config: ImaginationConfig, progress: bool = True
-                      ) -> Path:
-    """Train (or resume) an imagination model into the folder ``out``."""
+def train_imagination(data: str, out: str, config: ImaginationConfig, progress: bool = True,
+                      device: str = "auto") -> Path:
+    """Train (or resume) an imagination model into the folder ``out`` on ``device``
+    (``models.training.resolve_device``)."""
     config.validate()
+    resolve_device(device)  # before any work
     identity = {"data": str(Path(data).resolve()), "config": config.to_dict()}
     check_run_folder(Path(out), identity)
     torch.manual_seed(config.seed)
@@ -125,6 +127,7 @@ def train_imagination(data: str, out: str, config: ImaginationConfig, progress: 
         warmup_steps=config.warmup_steps, ema_power=config.ema_power,
         mixed_precision=config.mixed_precision, val_every=config.val_every,
         checkpoint_every=config.checkpoint_every, keep_checkpoints=2, seed=config.seed,
+        device=device,
     )
     return run_training(model, out, identity, settings, sample_batch, export, validate,
                         desc=f"imagination {config.modality}", progress=progress)

@@ -47,6 +47,23 @@ from tacimag.models.ema import EMA
 from tacimag.progress import ProgressBar
 from tacimag.testing_hooks import kill_point
 
+DEVICES = ("auto", "cpu", "cuda")
+
+
+def resolve_device(device: str = "auto") -> torch.device:
+    """``auto`` (a GPU when torch sees one, else the CPU), ``cpu`` or ``cuda``.
+
+    ValueError (one line) for another name, or ``cuda`` where torch sees no GPU.
+    """
+    if device not in DEVICES:
+        raise ValueError(f"--device must be one of {', '.join(DEVICES)}, got {device!r}")
+    if device == "cuda" and not torch.cuda.is_available():
+        raise ValueError("--device cuda: torch sees no CUDA device on this machine "
+                         "(torch.cuda.is_available() is False)")
+    if device == "auto":
+        device = "cuda" if torch.cuda.is_available() else "cpu"
+    return torch.device(device)
+
 
 @dataclass(frozen=True)
 class TrainSettings:
@@ -60,6 +77,7 @@ class TrainSettings:
     checkpoint_every: int
     keep_checkpoints: int
     seed: int
+    device: str = "auto"  # not part of a run's identity: a run may resume on another device
 
 
 def check_run_folder(out_dir: Path, identity: dict) -> None:
@@ -109,9 +127,10 @@ def run_training(model: nn.Module, out_dir: str | Path, identity: dict, settings
         validate: returns metrics of the EMA model, logged to ``log.jsonl``.
     """
     out_dir = Path(out_dir)
+    device = resolve_device(settings.device)
     check_run_folder(out_dir, identity)
     accelerator = Accelerator(mixed_precision=settings.mixed_precision,
-                              cpu=not torch.cuda.is_available())
+                              cpu=device.type == "cpu")
     parameters = [p for p in model.parameters() if p.requires_grad]
     optimizer = make_optimizer(parameters, settings.lr, settings.weight_decay)
     lr_schedule = get_cosine_schedule_with_warmup(optimizer, settings.warmup_steps, settings.steps)

@@ -66,8 +66,8 @@ class PolicyRunner:
 
     @classmethod
     def load(cls, run_dir: str | Path, weights: str | Path | None = None, seed: int = 0,
-             uncertainty_samples: int = 0) -> PolicyRunner:
-        return cls(load_policy(run_dir, weights), seed=seed,
+             uncertainty_samples: int = 0, device: str = "cpu") -> PolicyRunner:
+        return cls(load_policy(run_dir, weights, device=device), seed=seed,
                    uncertainty_samples=uncertainty_samples)
 
     def reset(self, seed: int | None = None) -> None:

@@ -25,6 +25,7 @@ from tacimag.models.checkpoint import (
     write_folder_config,
     write_tensors,
 )
+from tacimag.models.training import resolve_device
 from tacimag.policy.config import TACTILE_CONFIGS, PolicyConfig
 from tacimag.policy.model import DiffusionPolicy, PolicySpec
 from tacimag.policy.tactile import ImaginedTactile, RealTactile, TactileSource
@@ -85,8 +86,11 @@ def policy_checkpoints(run_dir: str | Path) -> list[Path]:
     return sorted(Path(run_dir).glob("checkpoints/step_*/policy.safetensors"))
 
 
-def load_policy(run_dir: str | Path, weights: str | Path | None = None) -> DiffusionPolicy:
-    """Load a policy (newest weights unless ``weights`` names a checkpoint's file)."""
+def load_policy(run_dir: str | Path, weights: str | Path | None = None,
+                device: str = "cpu") -> DiffusionPolicy:
+    """Load a policy (newest weights unless ``weights`` names a checkpoint's file) onto
+    ``device`` (``cpu``, ``cuda`` or ``auto``: ``models.training.resolve_device``)."""
+    target = resolve_device(device)
     run_dir = Path(run_dir)
     meta = read_policy_config(run_dir)
     try:
@@ -102,4 +106,4 @@ def load_policy(run_dir: str | Path, weights: str | Path | None = None) -> Diffu
     # saved when a policy read one camera, through ``vision_encoder``
     tensors = {OLD_CAMERA_ENCODER.sub("camera_encoders.0.", k): v for k, v in tensors.items()}
     load_module_state(policy, tensors, "", str(path))
-    return policy.eval().requires_grad_(False)
+    return policy.to(target).eval().requires_grad_(False)

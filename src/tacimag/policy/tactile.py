@@ -75,6 +75,8 @@ class ImaginedTactile(TactileSource):
         keys = self.model.required_keys
         b, t = obs[keys[0]].shape[:2]
         device = obs[keys[0]].device
+        if self.model.state_min.device != device:  # the policy moved (to a GPU): G_phi follows
+            self.model.to(device)
         flat = {k: obs[k].reshape(b * t, *obs[k].shape[2:]) for k in keys}
         cond = self.model.condition(flat, train=False)
         x = self.model.sample(cond, self.num_steps, generator)

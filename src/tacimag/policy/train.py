@@ -20,7 +20,12 @@ from tacimag.data.store import DatasetError, EpisodeStore
 from tacimag.imagination.config import DATASET_KEY
 from tacimag.imagination.pretrained import check_model_folder
 from tacimag.models.checkpoint import CheckpointError, write_tensors
-from tacimag.models.training import TrainSettings, check_run_folder, run_training
+from tacimag.models.training import (
+    TrainSettings,
+    check_run_folder,
+    resolve_device,
+    run_training,
+)
 from tacimag.policy.actions import QUAT_KEY, TCP_KEY, commanded_actions, relative_poses
 from tacimag.policy.config import PolicyConfig
 from tacimag.policy.model import DiffusionPolicy, fit_policy_spec, resize_camera
@@ -52,8 +57,11 @@ def _resized(camera: np.ndarray, size: tuple[int, int], chunk: int = 1024) -> np
 
 
 def train_policy(data: str, out: str, config: PolicyConfig, imagination: str | None = None,
-                 progress: bool = True) -> Path:
+                 progress: bool = True, device: str = "auto") -> Path:
+    """Train (or resume) a policy into the folder ``out`` on ``device``
+    (``models.training.resolve_device``); see the module docstring."""
     config.validate()
+    resolve_device(device)  # before any work
     out_dir = Path(out)
     imagination_meta = None
     if config.source == "imagined":
@@ -182,7 +190,7 @@ def train_policy(data: str, out: str, config: PolicyConfig, imagination: str | N
         warmup_steps=config.warmup_steps, ema_power=config.ema_power,
         mixed_precision=config.mixed_precision, val_every=config.val_every,
         checkpoint_every=config.checkpoint_every, keep_checkpoints=config.keep_checkpoints,
-        seed=config.seed,
+        seed=config.seed, device=device,
     )
     return run_training(policy, out_dir, identity, settings, sample_batch, export, validate,
                         desc=f"policy {config.tactile}", progress=progress)
