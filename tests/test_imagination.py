@@ -227,3 +227,28 @@ def test_cli_eval_writes_metrics_and_figures(trained, data, tmp_path, capsys):
 def test_rerun_with_other_settings_is_refused(data, trained):
     with pytest.raises(FileExistsError, match="other data or settings"):
         train_imagination(data, trained["tacff"], tiny_config(steps=21), progress=False)
+
+
+def test_a_residual_force_field_model_diffuses_the_deviation_from_the_training_mean(
+        data, tmp_path):
+    from tacimag.data.frames import load_frames, split_episodes
+
+    config = tiny_config(force_field_target="residual", steps=4, val_every=4, checkpoint_every=4)
+    folder = train_imagination(data, str(tmp_path / "residual"), config, progress=False)
+    model = load_pretrained(folder)  # the mean field travels in the weights file
+    store = EpisodeStore.open(data)
+    train_ids, _ = split_episodes(len(store), config.val_fraction, config.seed)
+    mean = load_frames(store, ["tactile_ff"], train_ids)["tactile_ff"].mean(axis=0)
+    # a diffused target of 0 is the training mean, in newtons
+    zero = torch.zeros(1, *model.target_chw)
+    np.testing.assert_allclose(model.unnormalize_target(zero)[0].numpy(), mean, atol=1e-6)
+    fields = torch.from_numpy(load_frames(store, ["tactile_ff"], [0])["tactile_ff"])
+    np.testing.assert_allclose(model.unnormalize_target(model.normalize_target(fields)).numpy(),
+                               fields.numpy(), atol=1e-5)
+    # a scaled model (the default, and every model saved before the option) has no offset
+    scaled = load_pretrained(train_imagination(data, str(tmp_path / "scaled"),
+                                               tiny_config(steps=4, val_every=4,
+                                                           checkpoint_every=4), progress=False))
+    assert float(scaled.background.abs().max()) == 0.0
+    with pytest.raises(ValueError, match="force_field_target"):
+        tiny_config(force_field_target="centred").validate()

@@ -239,6 +239,8 @@ def cmd_train_imagination(args) -> int:
         overrides["seed"] = args.seed
     if args.prediction_type:
         overrides["prediction_type"] = args.prediction_type
+    if args.force_field_target:
+        overrides["force_field_target"] = args.force_field_target
     if args.camera:
         overrides["camera"] = args.camera
     if args.batch_size is not None:
@@ -563,6 +565,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--batch-size", type=int)
     p.add_argument("--camera", help="camera key to condition on (default: the task's camera)")
     p.add_argument("--prediction-type", choices=["epsilon", "sample"])
+    p.add_argument("--force-field-target", choices=["scaled", "residual"],
+                   help="TacFF: diffuse the scaled field (default) or its deviation from "
+                        "the training frames' mean field")
     p.add_argument("--checkpoint-every", type=int,
                    help="steps between checkpoints, which a rerun resumes from")
     add_device_argument(p)

@@ -45,8 +45,13 @@ class ImaginationConfig:
             faster: overfitting 8 force fields for 600 steps, DDIM-10 samples
             correlate 0.999 with their targets with ``sample`` and 0.1-0.3 with
             ``epsilon``.
+        force_field_target: what a TacFF model diffuses: ``scaled`` (the field
+            over a per-channel scale; the default) or ``residual`` (the field
+            minus the training frames' per-cell mean, over a per-channel scale of
+            that deviation: a model whose output is 0 predicts the training mean,
+            which on a task held in the grasp from the first step, ``pih``, is a
+            strong floor).
         num_train_timesteps / num_inference_steps: DDPM steps / DDIM steps.
-    Training:
         steps, batch_size, lr, weight_decay, warmup_steps, ema_power,
         mixed_precision (``no`` | ``bf16``), val_every, checkpoint_every,
         val_fraction (held-out episodes), seed.
@@ -63,6 +68,7 @@ class ImaginationConfig:
     tacrgb_size: tuple[int, int] = (64, 80)
     tacrgb_unshuffle: int = 4
     prediction_type: str = "sample"
+    force_field_target: str = "scaled"
     num_train_timesteps: int = 100
     num_inference_steps: int = 10
     state_embed_dim: int = 64
@@ -110,6 +116,9 @@ class ImaginationConfig:
             raise ValueError(f"modality must be one of {MODALITIES}, got {self.modality!r}")
         if self.prediction_type not in ("epsilon", "sample"):
             raise ValueError("prediction_type must be 'epsilon' or 'sample'")
+        if self.force_field_target not in ("residual", "scaled"):
+            raise ValueError(f"force_field_target must be 'residual' or 'scaled', got "
+                             f"{self.force_field_target!r}")
         if self.n_obs_steps != 1:
             raise ValueError("only n_obs_steps=1 (the paper's setting) is implemented")
         if self.mixed_precision not in ("no", "bf16"):
@@ -133,4 +142,6 @@ class ImaginationConfig:
     def from_dict(cls, data: dict) -> ImaginationConfig:
         from tacimag.models.checkpoint import config_from_dict
 
+        # saved before the option existed: those models diffused the scaled field
+        data = {"force_field_target": "scaled", **data}
         return config_from_dict(cls, data, ("block_channels", "tacrgb_size"))

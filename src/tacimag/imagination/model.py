@@ -77,7 +77,9 @@ def fit_spec(task: str, modality: str, camera_key: str, state_keys: tuple[str, .
     """Normalisation statistics from the training frames."""
     target = frames[DATASET_KEY[modality]]
     if modality == "tacff":
-        scale = np.percentile(np.abs(target).reshape(-1, target.shape[-1]), 99.9, axis=0)
+        # background: None, or the per-cell mean field (rows, cols, 3) of a residual target
+        field = target if background is None else target - background[None]
+        scale = np.percentile(np.abs(field).reshape(-1, target.shape[-1]), 99.9, axis=0)
     else:
         deviation = np.abs(target.astype(np.float32) - background.astype(np.float32))
         scale = np.array([np.percentile(deviation, 99.9)])
@@ -164,12 +166,16 @@ class TactileImagination(nn.Module):
         self.register_buffer("state_max", torch.tensor(spec.state_max, dtype=torch.float32))
         self.register_buffer("tactile_scale", torch.tensor(spec.tactile_scale, dtype=torch.float32))
         bg = torch.zeros(self.target_chw)
-        if spec.modality == "tacrgb":
+        if spec.modality == "tacff" and background is not None:
+            # a residual target: the training frames' per-cell mean field, (rows, cols, 3) N
+            bg = torch.from_numpy(np.asarray(background, np.float32)).permute(2, 0, 1)
+        elif spec.modality == "tacrgb":
             if background is None:
                 raise ValueError("a TacRGB model needs the sensor's background frame")
             frame = torch.from_numpy(np.asarray(background)).permute(2, 0, 1)[None].float()
             bg = self._resize(frame, self.target_chw[1:])[0]
-        self.register_buffer("background", bg)  # TacRGB: (3, h, w) in 0..255 units
+        # TacRGB: (3, h, w) in 0..255 units; TacFF: (3, rows, cols) N, zero unless residual
+        self.register_buffer("background", bg)
         self.noise_scheduler, self.sampler = make_schedulers(config)
 
     # ------------------------------------------------------------ normalisation
@@ -188,14 +194,15 @@ class TactileImagination(nn.Module):
         """Dataset tactile (B, *tactile_shape) -> diffused target (B, C, h, w)."""
         x = tactile.float().permute(0, 3, 1, 2)
         if self.spec.modality == "tacff":
-            return x / self.tactile_scale[None, :, None, None]
+            return (x - self.background) / self.tactile_scale[None, :, None, None]
         x = self._resize(x, self.target_chw[1:])
         return ((x - self.background) / self.tactile_scale).clamp(-1.0, 1.0)
 
     def unnormalize_target(self, x: torch.Tensor) -> torch.Tensor:
         """Diffused target (B, C, h, w) -> dataset layout (B, *tactile_shape), float."""
         if self.spec.modality == "tacff":
-            return (x * self.tactile_scale[None, :, None, None]).permute(0, 2, 3, 1)
+            return (x * self.tactile_scale[None, :, None, None] + self.background
+                    ).permute(0, 2, 3, 1)
         image = x * self.tactile_scale + self.background
         image = self._resize(image, self.spec.tactile_shape[:2])
         return image.clamp(0.0, 255.0).permute(0, 2, 3, 1)

@@ -51,6 +51,8 @@ def prepare_data(data: str, config: ImaginationConfig) -> dict:
     background = None
     if config.modality == "tacrgb":
         background = sensor_background(store, train[target_key])
+    elif config.force_field_target == "residual":
+        background = train[target_key].mean(axis=0)  # (rows, cols, 3) N
     spec = fit_spec(store.attrs.get("task", "unknown"), config.modality, camera, keys_state, train,
                     state_vector(train, keys_state), background)
 
