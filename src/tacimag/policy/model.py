@@ -1,10 +1,10 @@
 """The touch-informed Diffusion Policy (stage 2 of TacImag).
 
-One encoder per camera and per tactile modality, features concatenated per observation step and
-flattened over the observation horizon into the global conditioning of a
-temporal 1-D U-Net (FiLM), which denoises a 16-step action sequence with
-DDPM (100 steps, noise prediction) at training and DDIM (10 steps) at
-inference::
+One encoder per camera and per tactile modality, features concatenated per
+observation step and flattened over the observation horizon into the global
+conditioning of a temporal 1-D U-Net (FiLM), which denoises a 16-step action
+sequence with DDPM (100 steps, noise prediction) at training and DDIM (10
+steps) at inference::
 
     each camera (B, 2, H, W, 3) --crop--> its image encoder --\\
     tactile from the source (B, 2, ...) --> tactile encoder ----+--> (B, 2 * D) global cond
