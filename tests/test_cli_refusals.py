@@ -78,6 +78,10 @@ def test_train_imagination_leaves_an_existing_folder_alone(tmp_path, capsys, dat
     (["--checkpoint-every", "-3"], "checkpoint_every must be >= 1, got -3"),
     (["--steps", "0"], "steps must be >= 1, got 0"),
     (["--batch-size", "0"], "batch_size must be >= 1, got 0"),
+    (["--image-size", "0", "64"], "image_size must hold integers >= 1"),
+    (["--camera", "rgb_wrist", "rgb_wrist"], "cameras must be distinct camera keys"),
+    (["--camera", "rgb_side"], "has no camera key 'rgb_side'"),
+    (["--state-keys", "ee_quat"], "state_keys must include it"),
 ])
 def test_train_policy_refuses_bad_numbers(tmp_path, capsys, data, extra, expected):
     out = tmp_path / "run"

@@ -411,6 +411,8 @@ def cmd_train_policy(args) -> int:
                                    ("cameras", tuple(args.camera) if args.camera else None),
                                    ("state_keys",
                                     tuple(args.state_keys) if args.state_keys else None),
+                                   ("image_size",
+                                    tuple(args.image_size) if args.image_size else None),
                                    ("checkpoint_every", args.checkpoint_every),
                                    ("position_actions", args.position_actions),
                                    ("rotation_actions", args.rotation_actions))
@@ -618,6 +620,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--camera", nargs="+", metavar="KEY",
                    help="camera key(s) the policy reads, each through its own encoder, e.g. "
                         "--camera rgb_wrist rgb_front (default: the task's camera)")
+    p.add_argument("--image-size", type=int, nargs=2, metavar=("H", "W"),
+                   help="resize every camera to H x W before its encoder (quick preset: "
+                        "64 64; the paper preset keeps the data's)")
     p.add_argument("--state-keys", nargs="+", metavar="KEY",
                    help="proprioception keys the policy reads, e.g. --state-keys ee_pos "
                         "ee_target_pos (default: every one the data has)")
