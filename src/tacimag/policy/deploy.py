@@ -49,6 +49,14 @@ from tacimag.policy.tactile import strip_tactile
 UNCERTAINTY_SEED = 7919  # offset of the uncertainty generator's seed from the runner's
 
 
+def check_uncertainty_samples(policy: DiffusionPolicy, samples: int) -> None:
+    """ValueError (one line) unless ``samples`` is 0 or the policy imagines its touch."""
+    check_int("uncertainty_samples", samples, 0)
+    if samples and policy.config.source != "imagined":
+        raise ValueError(f"imagination uncertainty needs an *_imag run; this one is "
+                         f"{policy.config.tactile!r}")
+
+
 class PolicyRunner:
     def __init__(self, policy: DiffusionPolicy, seed: int = 0,
                  model_lock: AbstractContextManager | None = None,
@@ -57,10 +65,7 @@ class PolicyRunner:
         self.seed = seed
         self.model_lock = model_lock if model_lock is not None else nullcontext()
         self.keys = policy.observation_keys
-        check_int("uncertainty_samples", uncertainty_samples, 0)
-        if uncertainty_samples and policy.config.source != "imagined":
-            raise ValueError(f"imagination uncertainty needs an *_imag run; this one is "
-                             f"{policy.config.tactile!r}")
+        check_uncertainty_samples(policy, uncertainty_samples)
         self.uncertainty_samples = uncertainty_samples
         self.reset()
 

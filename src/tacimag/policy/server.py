@@ -35,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tacimag.policy.deploy import PolicyRunner
+from tacimag.policy.deploy import PolicyRunner, check_uncertainty_samples
 from tacimag.policy.model import DiffusionPolicy
 from tacimag.policy.protocol import (
     PROTOCOL_VERSION,
@@ -177,9 +177,7 @@ class PolicyServer:
         self.config.validate()
         self.policy = policy.eval()
         self.run = run
-        if self.config.uncertainty_samples and policy.config.source != "imagined":
-            raise ValueError(f"--with-uncertainty needs an *_imag run; {run or 'this run'} is "
-                             f"{policy.config.tactile!r}")
+        check_uncertainty_samples(policy, self.config.uncertainty_samples)  # at start
         self.spec = observation_spec(policy)
         self.max_frame_bytes = self.config.max_frame_bytes or default_frame_limit(self.spec)
         self._model_lock = threading.Lock()

@@ -104,8 +104,8 @@ def train_policy(data: str, out: str, config: PolicyConfig, imagination: str | N
     train_ids, val_ids = split_episodes(len(store), config.val_fraction, config.seed)
     all_ids = list(range(len(store)))
     # the TCP's pose builds the labels even where the policy does not observe it
-    label_keys = [k for k in (TCP_KEY, QUAT_KEY, TARGET_KEY) if k not in obs_keys
-                  and (k != TARGET_KEY or relative)]
+    pose_keys = (TCP_KEY, QUAT_KEY, TARGET_KEY) if relative else (TCP_KEY, QUAT_KEY)
+    label_keys = [k for k in pose_keys if k not in obs_keys]
     frames = load_frames(store, [*obs_keys, *label_keys, "action"], all_ids)
     episode_ends = np.cumsum([np.sum(frames["episode"] == i) for i in all_ids])
     label_values = None
