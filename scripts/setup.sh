@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # Idempotent set-up for a fresh clone: system packages for headless rendering
 # (when missing and we may install them), a virtual environment in .venv, torch
-# pinned to the CPU build (constraints.txt), and the project with its dev tools and
-# the viewer's extra (rerun-sdk, for `tacimag view` and its tests).
+# pinned to the CPU build (constraints.txt), and the project with its dev tools, the
+# viewer's extra (rerun-sdk, for `tacimag view` and its tests) and Ray's (for
+# `tacimag study --executor ray` and its tests).
 # Reruns are near-instant: the install is redone only when its inputs change.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -48,8 +49,8 @@ if ! { [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$want" ] && [ -x .venv/bin/taci
   echo "setup: installing tacimag and its dependencies into .venv (torch pinned to the CPU build;" \
        "a minute or two the first time)"
   .venv/bin/python -m pip install -q --upgrade pip 2>&1 | grep -v "^WARNING: Location" || true
-  .venv/bin/python -m pip install -q -c constraints.txt -e ".[dev,view]" 2>&1 | grep -v "^WARNING: Location" || true
-  .venv/bin/python -c "import tacimag, torch, mujoco, zarr, taxim, rerun" || { echo "setup: install failed" >&2; exit 1; }
+  .venv/bin/python -m pip install -q -c constraints.txt -e ".[dev,view,ray]" 2>&1 | grep -v "^WARNING: Location" || true
+  .venv/bin/python -c "import tacimag, torch, mujoco, zarr, taxim, rerun, ray" || { echo "setup: install failed" >&2; exit 1; }
   echo "$want" > "$stamp"
 fi
 

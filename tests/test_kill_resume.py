@@ -228,3 +228,69 @@ def test_a_run_killed_writing_its_first_run_json_starts_over(tmp_path):
     with pytest.raises(FileExistsError, match="not a tacimag training run"):
         check_run_folder(out, identity)
     assert leftover.exists() and (out / "notes.txt").read_text() == "mine"
+
+
+def unit_processes(root: Path) -> list[int]:
+    """Pids of processes whose command line names the study folder ``root``."""
+    pids = []
+    for proc in Path("/proc").iterdir():
+        try:
+            if proc.name.isdigit() and str(root) in (proc / "cmdline").read_bytes().decode(
+                    errors="replace").replace("\0", " "):
+                pids.append(int(proc.name))
+        except OSError:
+            pass
+    return pids
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(sys.platform != "linux", reason="reads /proc")
+def test_study_on_ray_with_its_driver_killed_reruns_to_the_local_results(tmp_path, refs):
+    pytest.importorskip("ray")
+    import time
+
+    log = tmp_path / "reference-evaluate.log"
+    with open(log, "w") as out:
+        reference = subprocess.Popen(
+            [sys.executable, "-m", "tacimag.cli", "evaluate", "--run", str(refs / "policy"),
+             "--checkpoints", "1", "--inits", "2", "--workers", "1", "--videos", "0"],
+            stdout=out, stderr=subprocess.STDOUT)
+    root = tmp_path / "study"
+    command = [sys.executable, "-m", "tacimag.cli", "study", *STUDY, "--out", str(root),
+               "--executor", "ray"]
+    driver = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                              env={**os.environ, "OMP_NUM_THREADS": "1"})
+    try:
+        # kill the driver alone (not its process group) once collection is done
+        deadline = time.time() + 240
+        while time.time() < deadline and driver.poll() is None:
+            if (root / "units" / "collect__pih.json").exists():
+                break
+            time.sleep(0.2)
+        assert driver.poll() is None, "the study ended before it could be killed"
+        os.kill(driver.pid, signal.SIGKILL)
+        driver.wait()
+        # Ray's processes end with their driver, and each unit with the worker that ran it
+        deadline = time.time() + 60
+        while unit_processes(root) and time.time() < deadline:
+            time.sleep(0.5)
+        assert unit_processes(root) == []
+        before = markers(root)
+        assert "collect__pih.json" in before and "report.json" not in before
+
+        run("study", *STUDY, "--out", str(root), "--executor", "ray")
+        assert reference.wait(timeout=300) == 0, log.read_text()[-2000:]
+    finally:
+        driver.kill()
+        reference.kill()
+    after = markers(root)
+    for name, marker in before.items():
+        assert after[name] == marker, name  # finished units were not redone
+    assert sorted(after) == ["collect__pih.json", "evaluate__pih__vision__seed0.json",
+                             "policy__pih__vision__seed0.json", "report.json"]
+    # the local executor's results, bit for bit (the study test: the same on local units)
+    run_dir = root / "pih" / "vision" / "seed0"
+    assert_same_files(root / "data" / "pih.zarr", refs / "data")
+    assert_same_training(run_dir, refs / "policy", "policy.safetensors")
+    assert evaluation(run_dir) == evaluation(refs / "policy")
+    shutil.rmtree(root)

@@ -113,3 +113,31 @@ def test_unknown_configuration_is_one_error_line(tmp_path, capsys):
     code = main(["study", "--tasks", "pih", "--tactile", "touch", "--out", str(tmp_path / "s")])
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1 and "touch" in err[0]
+
+
+@pytest.mark.parametrize("extra, named", [
+    (["--executor", "ray", "--jobs", "2"], "--jobs"),
+    (["--address", "auto"], "--address"),
+])
+def test_executor_options_that_do_not_go_together_are_one_error_line(tmp_path, capsys, extra,
+                                                                     named):
+    code = main(["study", *ARGS, "--out", str(tmp_path / "s"), *extra])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and named in err[0]
+    assert not (tmp_path / "s").exists()  # refused before anything runs
+
+
+def test_ray_tasks_ask_for_the_workers_cpus_and_a_gpu_only_to_train():
+    from tacimag.evaluation.executors import RayExecutor
+
+    units = {u.kind: u for u in build_plan("s", TASKS, TACTILE, SEEDS, "quick",
+                                           StudySettings(workers=8))}
+    executor = object.__new__(RayExecutor)  # its resource rule, without a cluster
+    executor.gpus, executor.node_cpus = 4, 16
+    asked = {kind: executor.resources(unit) for kind, unit in units.items()}
+    assert asked["policy"] == asked["imagination"] == {"num_cpus": 1, "num_gpus": 1}
+    assert asked["collect"] == asked["evaluate"] == {"num_cpus": 8, "num_gpus": 0}
+    assert asked["report"] == asked["eval-imagination"] == {"num_cpus": 1, "num_gpus": 0}
+    executor.gpus, executor.node_cpus = 0, 2  # a CPU cluster of 2-core nodes
+    assert executor.resources(units["policy"]) == {"num_cpus": 1, "num_gpus": 0}
+    assert executor.resources(units["evaluate"]) == {"num_cpus": 2, "num_gpus": 0}

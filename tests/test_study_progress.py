@@ -11,6 +11,7 @@ import pytest
 
 from tacimag.cli import demo_duration_note
 from tacimag.evaluation import study
+from tacimag.evaluation.executors import LocalExecutor
 from tacimag.evaluation.study import Unit, run_units
 from tacimag.evaluation.study_progress import (
     Estimate,
@@ -286,7 +287,7 @@ def test_the_runner_shows_start_done_and_progress_of_fake_units(tmp_path, monkey
     root = tmp_path / "study"
     stream = io.StringIO()
     display = StudyDisplay(StudyProgress(units, set(), jobs=2), stream, plain_interval_s=0.0)
-    run_units(root, units, set(), jobs=2, display=display)
+    run_units(root, units, set(), LocalExecutor(2), display=display)
     lines = stream.getvalue().splitlines()
     events = [x.split()[:2] for x in lines if x.startswith(("start ", "done "))]
     assert events[:2] == [["start", "first"], ["done", "first"]]  # the others wait for it

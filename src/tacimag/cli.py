@@ -316,8 +316,11 @@ def cmd_study(args) -> int:
         return 0
     if args.plan_out:
         return 0
-    root = run_study(args.out, tasks, tactile, seeds, args.preset, jobs=args.jobs,
-                     settings=settings)
+    from tacimag.evaluation.executors import make_executor
+
+    executor = make_executor(args.executor, args.jobs, args.address)
+    root = run_study(args.out, tasks, tactile, seeds, args.preset, settings=settings,
+                     executor=executor)
     print(f"report: {root / 'report.html'}")
     return 0
 
@@ -682,7 +685,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--size", choices=["tiny", "quick", "paper"],
                    help="episode/step/evaluation counts (default: the preset's)")
     p.add_argument("--out", required=True)
-    p.add_argument("--jobs", type=int, default=1, help="independent units run side by side")
+    p.add_argument("--jobs", type=int, default=1,
+                   help="local executor: independent units run side by side")
+    p.add_argument("--executor", choices=["local", "ray"], default="local",
+                   help="where units run: local subprocesses (default) or Ray tasks "
+                        '(pip install "tacimag[ray]"; docs/scale.md)')
+    p.add_argument("--address", help="ray: the cluster to join (auto, or ray://HOST:PORT); "
+                                     "default: a local Ray instance on this machine's CPUs")
     p.add_argument("--dry-run", action="store_true", help="print the plan and what is done")
     p.add_argument("--plan-out", help="write the plan (units, dependencies, commands) as JSON")
     p.set_defaults(func=cmd_study)

@@ -4,7 +4,8 @@ Each unit is one ``tacimag`` command: collect the demonstrations of a task,
 train and score stage 1 per task and representation, train stage 2 per task
 x configuration x seed, evaluate each policy, write the report. Units form a
 dependency graph; ``--dry-run`` prints it, ``--plan-out jobs.json`` writes it
-for a cluster scheduler, ``--jobs N`` runs independent units side by side.
+for a cluster scheduler, ``--jobs N`` runs independent units side by side, and
+``--executor ray`` runs them as tasks on a Ray cluster (``executors``).
 
 Resumable: a finished unit leaves ``units/<id>.json`` holding a hash of its
 command and of its dependencies' hashes. A rerun skips units whose hash
@@ -29,12 +30,12 @@ import subprocess
 import sys
 import time
 from collections.abc import Callable
-from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
 from dataclasses import asdict, dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import TextIO
 
+from tacimag.evaluation.executors import Executor, LocalExecutor
 from tacimag.evaluation.study_progress import (
     StudyDisplay,
     StudyProgress,
@@ -93,6 +94,10 @@ class Unit:
     # ("ep": episodes or rollouts, "step": training steps); 1 and "" for a unit without a bar
     work: int = 1
     work_unit: str = ""
+    # what it asks of a cluster (``executors.RayExecutor``; not part of its hash): CPUs
+    # (a collection's or an evaluation's workers), and a GPU when the cluster has one
+    cpus: int = 1
+    wants_gpu: bool = False
 
 
 def _tacimag() -> list[str]:
@@ -120,7 +125,7 @@ def build_plan(out: str, tasks: list[str], tactile: list[str], seeds: list[int],
         units.append(Unit(f"collect:{task}", "collect", [
             "collect", "--task", task, "--episodes", str(s.episodes), "--out", data,
             "--seed", "0", "--workers", str(s.workers), "--append", "--preset", model_preset],
-            output=data, work=s.episodes, work_unit="ep"))
+            output=data, work=s.episodes, work_unit="ep", cpus=s.workers))
         # a stage-1 model (and its fidelity) for each representation a configuration imagines
         modalities = sorted({TACTILE_CONFIGS[t][0] for t in tactile
                              if TACTILE_CONFIGS[t][1] == "imagined"})
@@ -130,7 +135,7 @@ def build_plan(out: str, tasks: list[str], tactile: list[str], seeds: list[int],
                 "train-imagination", "--data", data, "--modality", modality, "--out", model,
                 "--preset", model_preset, "--steps", str(s.imagination_steps)],
                 deps=[f"collect:{task}"], output=model, work=s.imagination_steps,
-                work_unit="step"))
+                work_unit="step", wants_gpu=True))
             units.append(Unit(f"eval-imagination:{task}:{modality}", "eval-imagination", [
                 "eval-imagination", "--model", model, "--data", data, "--max-frames", "600"],
                 deps=[f"imagination:{task}:{modality}"]))
@@ -148,12 +153,12 @@ def build_plan(out: str, tasks: list[str], tactile: list[str], seeds: list[int],
                     deps.append(f"imagination:{task}:{modality}")
                 units.append(Unit(f"policy:{task}:{name}:seed{seed}", "policy", command,
                                   deps=deps, output=run, work=s.policy_steps,
-                                  work_unit="step"))
+                                  work_unit="step", wants_gpu=True))
                 units.append(Unit(f"evaluate:{task}:{name}:seed{seed}", "evaluate", [
                     "evaluate", "--run", run, "--checkpoints", str(s.eval_checkpoints),
                     "--inits", str(s.eval_inits), "--workers", str(s.workers),
                     "--videos", str(s.videos)], deps=[f"policy:{task}:{name}:seed{seed}"],
-                    work=s.eval_checkpoints * s.eval_inits, work_unit="ep"))
+                    work=s.eval_checkpoints * s.eval_inits, work_unit="ep", cpus=s.workers))
     units.append(Unit("report", "report", ["report", "--study", str(root)],
                       deps=[u.id for u in units if u.kind in ("evaluate", "eval-imagination")]))
     return units
@@ -218,25 +223,48 @@ def _progress_file(root: Path, unit_id: str) -> Path:
     return root / "logs" / (unit_id.replace(":", "__") + ".progress.json")
 
 
-def _run_unit(root: Path, unit: Unit, unit_hash: str, threads: int | None = None) -> None:
+def _die_with_parent() -> None:
+    """In a unit's subprocess (Linux): end when the process that started it ends, so that
+    a killed study (or Ray worker) leaves no unit running on unseen."""
+    import ctypes
+    import signal
+
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGTERM))  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
+def run_unit(root: Path, unit: Unit, unit_hash: str, threads: int | None = None,
+             cwd: str | None = None, env: dict[str, str] | None = None) -> None:
+    """Run one unit's command to its end and leave its marker; raise if it fails.
+
+    ``threads``: its torch threads (None: the default); ``cwd``: the folder its
+    relative paths (``root``, the command's) are relative to (default: this
+    process's); ``env``: variables added to its environment.
+    """
+    if cwd is not None:
+        root = Path(cwd) / root
     marker = _marker(root, unit.id)
+    output = Path(cwd or ".") / unit.output if unit.output else None
     if marker.exists():  # stale: its inputs or configuration changed
         marker.unlink()
-        if unit.output and Path(unit.output).exists() and unit.kind in ("imagination", "policy"):
+        if output is not None and output.exists() and unit.kind in ("imagination", "policy"):
             # the command refuses a folder trained with other settings: start it afresh
-            shutil.rmtree(unit.output)
+            shutil.rmtree(output)
     started, t0 = _now(), time.time()
     log_file = _log_file(root, unit.id)
     log_file.parent.mkdir(parents=True, exist_ok=True)
     progress_file = _progress_file(root, unit.id)
     progress_file.unlink(missing_ok=True)  # an earlier run's state is not this run's
-    env = dict(os.environ, PYTHONUNBUFFERED="1", **{PROGRESS_FILE_ENV: str(progress_file)})
+    env = dict(os.environ, **(env or {}), PYTHONUNBUFFERED="1",
+               **{PROGRESS_FILE_ENV: str(progress_file.resolve())})
     if threads is not None:
-        # units side by side: oversubscribed torch threads slow every unit ~10x on a CPU
         env["OMP_NUM_THREADS"] = str(threads)
     with open(log_file, "a") as f:
         proc = subprocess.run([*_tacimag(), *unit.command], stdout=f, stderr=subprocess.STDOUT,
-                              env=env)
+                              env=env, cwd=cwd,
+                              preexec_fn=_die_with_parent if sys.platform == "linux" else None)
     if proc.returncode != 0:
         tail = log_file.read_text().strip().splitlines()[-1:] or ["(no output)"]
         raise RuntimeError(f"study unit {unit.id} failed (exit {proc.returncode}): {tail[0]} "
@@ -247,10 +275,11 @@ def _run_unit(root: Path, unit: Unit, unit_hash: str, threads: int | None = None
                                   "duration_s": time.time() - t0}, indent=2))
 
 
-def run_units(root: Path, units: list[Unit], done: set[str], jobs: int = 1,
+def run_units(root: Path, units: list[Unit], done: set[str], executor: Executor | None = None,
               display: StudyDisplay | None = None,
               before_start: Callable[[Unit], None] | None = None) -> None:
-    """Run the units of a plan not done, ``jobs`` at a time, each after its dependencies.
+    """Run the units of a plan not done, each after its dependencies, on ``executor``
+    (default: one local unit at a time; ``executors``).
 
     The console (``display``; by default one on stdout that knows ``done``, the
     ids already finished; a given display's progress holds them itself) shows a
@@ -258,39 +287,36 @@ def run_units(root: Path, units: list[Unit], done: set[str], jobs: int = 1,
     time left. ``before_start(unit)`` is called just before a unit starts.
     """
     hashes = unit_hashes(units)
-    jobs = max(1, jobs)
+    executor = executor or LocalExecutor(1)
     if display is None:
-        display = StudyDisplay(StudyProgress(units, done, jobs))
+        display = StudyDisplay(StudyProgress(units, done, executor.parallelism))
     progress = display.progress
     pending = {u.id: u for u in units if u.id not in progress.done}
     running: dict = {}
-    threads = max(1, (os.cpu_count() or 1) // jobs) if jobs > 1 else None
-    with ThreadPoolExecutor(max_workers=jobs) as pool:
-        try:
-            while pending or running:
-                ready = [u for u in pending.values()
-                         if all(d in progress.done for d in u.deps)][: jobs - len(running)]
-                for unit in ready:
-                    if before_start is not None:
-                        before_start(unit)
-                    progress.start(unit.id, _progress_file(root, unit.id))
-                    display.message(f"start {unit.id}")
-                    running[pool.submit(_run_unit, root, unit, hashes[unit.id],
-                                        threads)] = unit.id
-                    pending.pop(unit.id)
-                if not running:
-                    raise RuntimeError("study plan has unsatisfiable dependencies")
-                finished, _ = wait(running, timeout=display.tick_s,
-                                   return_when=FIRST_COMPLETED)
-                for future in finished:
-                    unit_id = running.pop(future)
-                    future.result()  # re-raises a failed unit
-                    duration = progress.finish(unit_id)
-                    display.message(f"done  {unit_id}  ({format_duration(duration)}; "
-                                    f"{len(progress.done)}/{len(units)} units done)")
-                display.refresh()
-        finally:
-            display.close()  # before the pool waits for units still running
+    try:
+        while pending or running:
+            ready = [u for u in pending.values() if all(d in progress.done for d in u.deps)]
+            if executor.capacity is not None:
+                ready = ready[: executor.capacity - len(running)]
+            for unit in ready:
+                if before_start is not None:
+                    before_start(unit)
+                progress.start(unit.id, _progress_file(root, unit.id))
+                display.message(f"start {unit.id}")
+                running[executor.submit(root, unit, hashes[unit.id])] = unit.id
+                pending.pop(unit.id)
+            if not running:
+                raise RuntimeError("study plan has unsatisfiable dependencies")
+            for handle in executor.wait(list(running), timeout=display.tick_s):
+                unit_id = running.pop(handle)
+                executor.result(handle)  # re-raises a failed unit
+                duration = progress.finish(unit_id)
+                display.message(f"done  {unit_id}  ({format_duration(duration)}; "
+                                f"{len(progress.done)}/{len(units)} units done)")
+            display.refresh()
+    finally:
+        display.close()  # before the executor waits for units still running
+        executor.close()
 
 
 def _versions() -> dict:
@@ -305,9 +331,10 @@ def _versions() -> dict:
 
 def run_study(out: str, tasks: list[str], tactile: list[str], seeds: list[int],
               preset: str = "quick", jobs: int = 1, settings: StudySettings | None = None,
-              console: TextIO | None = None) -> Path:
-    """Run a study's plan (``build_plan``), skipping the units already done, and
-    show its progress on ``console`` (default stdout; ``StudyDisplay``)."""
+              console: TextIO | None = None, executor: Executor | None = None) -> Path:
+    """Run a study's plan (``build_plan``), skipping the units already done, on
+    ``executor`` (default: ``jobs`` local units side by side), and show its progress
+    on ``console`` (default stdout; ``StudyDisplay``)."""
     root = Path(out)
     units = build_plan(out, tasks, tactile, seeds, preset, settings)
     s = settings or StudySettings.preset("quick" if preset == "paper" else preset)
@@ -323,7 +350,8 @@ def run_study(out: str, tasks: list[str], tactile: list[str], seeds: list[int],
     for unit in units:
         if any(d not in done for d in unit.deps):
             done.discard(unit.id)
-    progress = StudyProgress(units, done, jobs, costs=measured_costs(preset))
+    executor = executor or LocalExecutor(jobs)
+    progress = StudyProgress(units, done, executor.parallelism, costs=measured_costs(preset))
     display = StudyDisplay(progress, console)
     display.message(f"study {root}: {len(units)} units, {len(done)} already done, "
                     f"{len(units) - len(done)} to run (logs in {root / 'logs'})")
@@ -334,7 +362,7 @@ def run_study(out: str, tasks: list[str], tactile: list[str], seeds: list[int],
             info["finished"] = _now()
             study_file.write_text(json.dumps(info, indent=2))
 
-    run_units(root, units, done, jobs, display, before_start)
+    run_units(root, units, done, executor, display, before_start)
     display.message(f"study done: {len(progress.done)}/{len(units)} units, "
                     f"{format_duration(progress.elapsed())}")
     if info["finished"] is None:  # nothing was left to run
