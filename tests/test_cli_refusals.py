@@ -127,12 +127,12 @@ def test_evaluate_refuses_bad_numbers(tmp_path, capsys, extra, expected):
 
 
 @pytest.mark.skipif(__import__("torch").cuda.is_available(), reason="this machine has a GPU")
-@pytest.mark.parametrize("command", ["train-imagination", "train-policy", "evaluate"])
+@pytest.mark.parametrize("command", ["train-imagination", "train-policy", "evaluate", "bench"])
 def test_device_cuda_without_a_gpu_is_refused_before_any_work(tmp_path, capsys, data, command):
     run = tmp_path / "run"
     argv = {"train-imagination": ["--data", str(data), "--modality", "tacff", "--out", str(run)],
             "train-policy": ["--data", str(data), "--tactile", "vision", "--out", str(run)],
-            "evaluate": ["--run", str(run)]}[command]
+            "evaluate": ["--run", str(run)], "bench": ["policy"]}[command]
     if command == "evaluate":
         run.mkdir()
         (run / "config.json").write_text('{"kind": "tacimag.policy"}')

@@ -10,7 +10,7 @@ import argparse
 import json
 import os
 import sys
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 
@@ -192,6 +192,26 @@ def cmd_view(args) -> int:
 
 
 def cmd_bench(args) -> int:
+    device = None
+    if args.device is not None:
+        if args.what not in ("imagination", "policy", "profile"):
+            raise ValueError(f"--device is for bench imagination, policy and profile; bench "
+                             f"{args.what} runs on the CPU")
+        from tacimag.models.training import resolve_device
+
+        device = str(resolve_device(args.device))
+    if args.what == "profile":
+        from tacimag.evaluation.cost import measure_profile
+
+        if args.preset == "all" or not args.out:
+            raise ValueError("bench profile needs one --preset (quick or paper) and --out FILE")
+        if Path(args.out).exists():
+            raise FileExistsError(f"{args.out} exists; give another --out")
+        profile = measure_profile(args.preset, device or "cpu", args.task)
+        profile.save(args.out)
+        print(json.dumps(asdict(profile), indent=2) if args.json else
+              f"device profile ({profile.device}, {args.preset} preset): {args.out}")
+        return 0
     if args.what == "sim":
         from tacimag.sim.bench import bench_sim, format_bench_sim
 
@@ -206,14 +226,14 @@ def cmd_bench(args) -> int:
         from tacimag.imagination.bench import bench_imagination, format_bench_imagination
 
         presets = ("quick", "paper") if args.preset == "all" else (args.preset,)
-        rows = bench_imagination(presets=presets)
+        rows = bench_imagination(presets=presets, device=device or "cpu")
         print(json.dumps(rows, indent=2) if args.json else format_bench_imagination(rows))
         return 0
     if args.what == "policy":
         from tacimag.policy.bench import bench_policy, format_bench_policy
 
         presets = ("quick", "paper") if args.preset == "all" else (args.preset,)
-        rows = bench_policy(presets=presets)
+        rows = bench_policy(presets=presets, device=device or "cpu")
         print(json.dumps(rows, indent=2) if args.json else format_bench_policy(rows))
         return 0
     if args.what == "serve":
@@ -312,8 +332,33 @@ def cmd_study(args) -> int:
         write_json(plan_json(units), args.plan_out)
         print(f"wrote the plan ({len(units)} units) to {args.plan_out}")
     if args.dry_run:
-        print(format_plan(units, finished_units(Path(args.out), units)))
+        from tacimag.evaluation.cost import (
+            DeviceProfile,
+            format_costs,
+            measured_unit_costs,
+            unit_costs,
+        )
+
+        done = finished_units(Path(args.out), units)
+        if args.profile:
+            profile = DeviceProfile.load(args.profile)
+            if profile.preset != args.preset:
+                raise ValueError(f"{args.profile}: profiled at the {profile.preset} preset, "
+                                 f"the study is at {args.preset}")
+            costs, source = unit_costs(units, profile), f"{profile.device}, {args.profile}"
+        else:
+            costs = measured_unit_costs(units, args.preset)
+            source = "as units of earlier studies took, two side by side on 2 CPU cores"
+        print(format_plan(units, done, costs))
+        if costs is None:
+            print(f"no cost estimate at the {args.preset} preset without a device profile: "
+                  f"measure one with tacimag bench profile --preset {args.preset} --out FILE, "
+                  "then --profile FILE")
+        else:
+            print(format_costs(units, costs, done, source))
         return 0
+    if args.profile:
+        raise ValueError("--profile is for --dry-run (a study's cost before it runs)")
     if args.plan_out:
         return 0
     from tacimag.evaluation.executors import make_executor
@@ -666,13 +711,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_serve)
 
     p = sub.add_parser("bench", help="benchmarks")
-    p.add_argument("what", choices=["sim", "imagination", "policy", "serve"])
+    p.add_argument("what", choices=["sim", "imagination", "policy", "serve", "profile"])
     p.add_argument("--task", default="pih")
     p.add_argument("--preset", default="quick", choices=["quick", "paper", "all"])
     p.add_argument("--steps", type=int, default=400)
     p.add_argument("--run", help="serve: benchmark this policy run (default: synthetic "
                                  "vision and ff_imag policies of the preset's shapes)")
     p.add_argument("--clients", type=int, default=4, help="serve: concurrent clients")
+    p.add_argument("--device", choices=["auto", "cpu", "cuda"],
+                   help="imagination, policy: where the models run (default cpu; auto: a GPU "
+                        "when torch sees one)")
+    p.add_argument("--out", help="profile: the device profile to write (JSON), for "
+                                 "tacimag study --dry-run --profile")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_bench)
 
@@ -692,7 +742,10 @@ def build_parser() -> argparse.ArgumentParser:
                         '(pip install "tacimag[ray]"; docs/scale.md)')
     p.add_argument("--address", help="ray: the cluster to join (auto, or ray://HOST:PORT); "
                                      "default: a local Ray instance on this machine's CPUs")
-    p.add_argument("--dry-run", action="store_true", help="print the plan and what is done")
+    p.add_argument("--dry-run", action="store_true",
+                   help="print the plan, what is done and what the rest costs")
+    p.add_argument("--profile", help="dry run: the device profile to cost the plan with "
+                                     "(tacimag bench profile --out FILE)")
     p.add_argument("--plan-out", help="write the plan (units, dependencies, commands) as JSON")
     p.set_defaults(func=cmd_study)
 

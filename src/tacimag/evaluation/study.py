@@ -179,7 +179,10 @@ def plan_json(units: list[Unit]) -> dict:
                        "shell": " ".join(["tacimag", *u.command])} for u in units]}
 
 
-def format_plan(units: list[Unit], done: set[str] | None = None) -> str:
+def format_plan(units: list[Unit], done: set[str] | None = None,
+                costs: dict[str, float] | None = None) -> str:
+    """One entry per unit: done or to do, its dependencies, its command, and with
+    ``costs`` (seconds per unit id; ``cost.unit_costs``) its estimated time."""
     done = done or set()
     lines = []
     for u in units:
@@ -187,7 +190,8 @@ def format_plan(units: list[Unit], done: set[str] | None = None) -> str:
         deps = f"  (after {', '.join(u.deps)})" if u.deps and u.kind != "report" else ""
         if u.kind == "report":
             deps = f"  (after all {len(u.deps)} evaluations)"
-        lines.append(f"[{state}] {u.id}{deps}\n        tacimag {' '.join(u.command)}")
+        cost = f"  ~{format_duration(costs[u.id])}" if costs is not None else ""
+        lines.append(f"[{state}] {u.id}{cost}{deps}\n        tacimag {' '.join(u.command)}")
     return "\n".join(lines)
 
 

@@ -49,17 +49,20 @@ def _batch(spec: ImaginationSpec, n: int) -> dict[str, torch.Tensor]:
     return batch
 
 
-def bench_one(modality: str, preset: str, train_repeats: int = 5, latency_repeats: int = 20
-              ) -> dict:
-    """Training step (fp32 and bf16 autocast) and ``imagine`` latency at batch 1 and 64."""
+def bench_one(modality: str, preset: str, train_repeats: int = 5, latency_repeats: int = 20,
+              device: str = "cpu") -> dict:
+    """Training step (fp32 and bf16 autocast) and ``imagine`` latency at batch 1 and 64,
+    on ``device`` (the one-thread latency on the CPU only)."""
     model, spec = _synthetic(modality, preset)
+    model.to(device)
     config = model.config
     optimizer = make_optimizer(list(model.parameters()), 1e-4)
-    batch = _batch(spec, config.batch_size)
+    batch = {k: v.to(device) for k, v in _batch(spec, config.batch_size).items()}
+    kind = torch.device(device).type
 
     def train_step(bf16: bool):
         model.train()
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+        with torch.autocast(kind, dtype=torch.bfloat16, enabled=bf16):
             loss = model.compute_loss(batch)
         loss.backward()
         optimizer.step()
@@ -68,14 +71,20 @@ def bench_one(modality: str, preset: str, train_repeats: int = 5, latency_repeat
     row = {"preset": preset, "modality": modality, "batch_size": config.batch_size,
            "params_m": sum(p.numel() for p in model.parameters()) / 1e6,
            "num_inference_steps": config.num_inference_steps,
-           "torch_threads": torch.get_num_threads()}
-    row["train_step_ms_fp32"] = 1e3 * median_seconds(lambda: train_step(False), train_repeats)
-    row["train_step_ms_bf16"] = 1e3 * median_seconds(lambda: train_step(True), train_repeats)
+           "torch_threads": torch.get_num_threads(), "device": str(device)}
+    row["train_step_ms_fp32"] = 1e3 * median_seconds(lambda: train_step(False), train_repeats,
+                                                     device=device)
+    row["train_step_ms_bf16"] = 1e3 * median_seconds(lambda: train_step(True), train_repeats,
+                                                     device=device)
     model.eval()
     for n in (1, 64):
         obs = {k: v[:n] for k, v in _batch(spec, n).items()}
         reps = latency_repeats if n == 1 else max(3, latency_repeats // 5)
-        row[f"ddim_latency_ms_b{n}"] = 1e3 * median_seconds(lambda o=obs: model.imagine(o), reps)
+        row[f"ddim_latency_ms_b{n}"] = 1e3 * median_seconds(lambda o=obs: model.imagine(o), reps,
+                                                            device=device)
+    row["ddim_latency_ms_b1_1thread"] = None
+    if kind != "cpu":
+        return row
     # a batch-1 query is dominated by per-layer overhead: one thread avoids sync costs
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
@@ -88,18 +97,21 @@ def bench_one(modality: str, preset: str, train_repeats: int = 5, latency_repeat
     return row
 
 
-def bench_imagination(modalities=("tacff", "tacrgb"), presets=("quick",)) -> list[dict]:
-    return [bench_one(m, p) for p in presets for m in modalities]
+def bench_imagination(modalities=("tacff", "tacrgb"), presets=("quick",), device: str = "cpu"
+                      ) -> list[dict]:
+    return [bench_one(m, p, device=device) for p in presets for m in modalities]
 
 
 def format_bench_imagination(rows: list[dict]) -> str:
     head = (f"{'preset':<7}{'modality':<9}{'params(M)':>10}{'train fp32':>12}{'train bf16':>12}"
             f"{'DDIM b1':>10}{'b1 1thr':>9}{'DDIM b64':>10}   (ms; train batch "
-            f"{rows[0]['batch_size']})")
+            f"{rows[0]['batch_size']}; on {rows[0]['device']})")
     lines = [head]
     for r in rows:
+        one_thread = r["ddim_latency_ms_b1_1thread"]
         lines.append(f"{r['preset']:<7}{r['modality']:<9}{r['params_m']:>10.2f}"
                      f"{r['train_step_ms_fp32']:>12.0f}{r['train_step_ms_bf16']:>12.0f}"
-                     f"{r['ddim_latency_ms_b1']:>10.1f}{r['ddim_latency_ms_b1_1thread']:>9.1f}"
+                     f"{r['ddim_latency_ms_b1']:>10.1f}"
+                     f"{'-' if one_thread is None else f'{one_thread:.1f}':>9}"
                      f"{r['ddim_latency_ms_b64']:>10.0f}")
     return "\n".join(lines)

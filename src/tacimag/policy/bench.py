@@ -105,8 +105,10 @@ def _precomputed(policy: DiffusionPolicy, batch: dict, preset: str) -> tuple[Dif
 
 
 def bench_one(tactile: str, preset: str = "quick", train_repeats: int = 3,
-              query_repeats: int = 10) -> dict:
-    policy = _policy(tactile, preset)
+              query_repeats: int = 10, device: str = "cpu") -> dict:
+    """Training step at the preset's batch and batch-1 queries of one configuration,
+    on ``device`` (the batch-1 queries with one torch thread where that is the CPU)."""
+    policy = _policy(tactile, preset).to(device)
     batch = _obs(policy, policy.config.batch_size, preset)
     trained, precompute_ms = policy, None
     if isinstance(policy.tactile, ImaginedTactile) and policy.config.imagination_samples > 0:
@@ -116,6 +118,7 @@ def bench_one(tactile: str, preset: str = "quick", train_repeats: int = 3,
         camera = batch["rgb_wrist"]
         batch = {**batch, "rgb_wrist": resize_camera(camera.flatten(0, 1), size).reshape(
             *camera.shape[:2], *size, 3)}
+    batch = {k: v.to(device) for k, v in batch.items()}
     optimizer = make_optimizer([p for p in policy.parameters() if p.requires_grad], 1e-4)
 
     def train_step():
@@ -127,34 +130,38 @@ def bench_one(tactile: str, preset: str = "quick", train_repeats: int = 3,
 
     row = {"preset": preset, "tactile": tactile, "batch_size": policy.config.batch_size,
            "params_m": sum(p.numel() for p in policy.parameters()) / 1e6,
-           "torch_threads": torch.get_num_threads()}
-    row["train_step_ms"] = 1e3 * median_seconds(train_step, train_repeats)
+           "torch_threads": torch.get_num_threads(), "device": str(device)}
+    row["train_step_ms"] = 1e3 * median_seconds(train_step, train_repeats, device=device)
     row["precompute_ms_per_frame"] = precompute_ms
     policy.eval()
     one = {k: v[:1] for k, v in _obs(policy, 1, preset).items() if k != "action"}
     threads = torch.get_num_threads()
-    torch.set_num_threads(1)  # batch-1 queries: one thread avoids synchronisation overhead
+    on_cpu = torch.device(device).type == "cpu"
+    if on_cpu:
+        torch.set_num_threads(1)  # batch-1 queries: one thread avoids synchronisation overhead
     try:
         row["query_ms_ddim10"] = 1e3 * median_seconds(lambda: policy.predict_actions(one),
-                                                 query_repeats)
+                                                 query_repeats, device=device)
         ddpm_policy = copy.copy(policy)
         ddpm_policy.sampler = DDPMScheduler.from_config(policy.noise_scheduler.config)
         row["query_ms_ddpm100"] = 1e3 * median_seconds(
-            lambda: ddpm_policy.predict_actions(one, num_steps=100), max(3, query_repeats // 3))
+            lambda: ddpm_policy.predict_actions(one, num_steps=100), max(3, query_repeats // 3),
+            device=device)
     finally:
         torch.set_num_threads(threads)
     return row
 
 
-def bench_policy(tactiles=tuple(TACTILE_CONFIGS), presets=("quick",)) -> list[dict]:
-    return [bench_one(t, p) for p in presets for t in tactiles]
+def bench_policy(tactiles=tuple(TACTILE_CONFIGS), presets=("quick",), device: str = "cpu"
+                 ) -> list[dict]:
+    return [bench_one(t, p, device=device) for p in presets for t in tactiles]
 
 
 def format_bench_policy(rows: list[dict]) -> str:
     lines = [f"{'preset':<7}{'tactile':<10}{'params(M)':>10}{'train step':>12}"
              f"{'imagine/frame':>15}{'query DDIM10':>14}{'query DDPM100':>15}   (ms; train "
              f"batch {rows[0]['batch_size']}; imagine/frame: the one-off precomputation of "
-             "*_imag; queries at batch 1, 1 thread)"]
+             f"*_imag; queries at batch 1; on {rows[0]['device']})"]
     for r in rows:
         pre = r.get("precompute_ms_per_frame")
         lines.append(f"{r['preset']:<7}{r['tactile']:<10}{r['params_m']:>10.2f}"
