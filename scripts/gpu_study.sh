@@ -5,13 +5,14 @@
 #   scripts/gpu_study.sh                 # sorting + sorting_blind, vision/ff_real/ff_imag
 #   SIZE=tiny scripts/gpu_study.sh       # the smoke size (tested on the CPU)
 #
-# Training units find the GPU through accelerate when torch has CUDA (rollout
-# workers are CPU processes); JOBS units run side by side and share the 16
-# cores. Note: scripts/setup.sh pins the CPU torch wheel (constraints.txt), and
-# the lent machine has no network to fetch a CUDA one; with the CPU wheel the
-# GPU idles and the gain is the 16 cores (8 units at once instead of 2). Budget: at most 8 minutes on the H100 for SIZE=quick (not yet
-# measured there: no GPU has been lent to this project's sessions so far).
-# Output: runs/gpu-study (everything) and results/gpu-study-$SIZE (summaries only:
+# Training units take the GPU (--device auto, the default; rollout workers are CPU
+# processes); JOBS units run side by side and share the 16 cores. On the lent
+# machine tacimag runs on the image's CUDA torch with the wheels of
+# scripts/gpu_wheels.sh (scripts/gpu_env.sh). Budget: at most 8 minutes on the
+# H100 for SIZE=quick (not yet measured there: no GPU has been lent to this
+# project's sessions so far).
+# Output: runs/gpu-study-$SIZE (everything) and results/gpu-study-$SIZE, or
+# $OUT/gpu-study-$SIZE on the lent machine (summaries only:
 # study.json, eval.json, metrics.json, configs and training logs; no weights).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -21,18 +22,13 @@ TASKS=${TASKS:-sorting,sorting_blind}
 TACTILE=${TACTILE:-vision,ff_real,ff_imag}
 SEEDS=${SEEDS:-0}
 JOBS=${JOBS:-8}
-OUT=${OUT:-runs/gpu-study-$SIZE}
-RESULTS=${RESULTS:-results/gpu-study-$SIZE}
+STUDY=${STUDY:-runs/gpu-study-$SIZE}
+# on the lent machine $OUT is the folder the device tool brings back: the summaries go there
+RESULTS=${RESULTS:-${OUT:-results}/gpu-study-$SIZE}
 
-scripts/setup.sh
-export MUJOCO_GL=${MUJOCO_GL:-egl}
-.venv/bin/python - <<'EOF'
-import os, torch
-print(f"device: {torch.cuda.get_device_name(0) if torch.cuda.is_available() else 'cpu'}; "
-      f"cores: {os.cpu_count()}")
-EOF
+source scripts/gpu_env.sh
 started=$(date +%s)
-.venv/bin/tacimag study --tasks "$TASKS" --tactile "$TACTILE" --seeds "$SEEDS" \
-    --size "$SIZE" --jobs "$JOBS" --out "$OUT"
-.venv/bin/tacimag report --study "$OUT" --save-summaries "$RESULTS"
+"$PY" -m tacimag.cli study --tasks "$TASKS" --tactile "$TACTILE" --seeds "$SEEDS" \
+    --size "$SIZE" --jobs "$JOBS" --out "$STUDY" --videos 0
+"$PY" -m tacimag.cli report --study "$STUDY" --save-summaries "$RESULTS"
 echo "gpu_study: $SIZE study finished in $(( $(date +%s) - started )) s; summaries in $RESULTS"

@@ -141,3 +141,15 @@ def test_ray_tasks_ask_for_the_workers_cpus_and_a_gpu_only_to_train():
     executor.gpus, executor.node_cpus = 0, 2  # a CPU cluster of 2-core nodes
     assert executor.resources(units["policy"]) == {"num_cpus": 1, "num_gpus": 0}
     assert executor.resources(units["evaluate"]) == {"num_cpus": 2, "num_gpus": 0}
+
+
+def test_videos_sets_each_evaluations_videos_and_refuses_a_negative_count(tmp_path, capsys):
+    plan = tmp_path / "jobs.json"
+    assert main(["study", *ARGS, "--out", str(tmp_path / "s"), "--videos", "0",
+                 "--plan-out", str(plan)]) == 0
+    evaluations = [j for j in json.loads(plan.read_text())["units"] if j["kind"] == "evaluate"]
+    assert evaluations and all(j["command"][-2:] == ["--videos", "0"] for j in evaluations)
+    capsys.readouterr()
+    code = main(["study", *ARGS, "--out", str(tmp_path / "s"), "--videos", "-1", "--dry-run"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "videos" in err[0]

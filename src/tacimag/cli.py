@@ -207,8 +207,8 @@ def cmd_bench(args) -> int:
             raise ValueError("bench profile needs one --preset (quick or paper) and --out FILE")
         if Path(args.out).exists():
             raise FileExistsError(f"{args.out} exists; give another --out")
-        profile = measure_profile(args.preset, device or "cpu", args.task)
-        profile.save(args.out)
+        profile, benches = measure_profile(args.preset, device or "cpu", args.task)
+        profile.save(args.out, benches)
         print(json.dumps(asdict(profile), indent=2) if args.json else
               f"device profile ({profile.device}, {args.preset} preset): {args.out}")
         return 0
@@ -325,6 +325,14 @@ def cmd_study(args) -> int:
     tasks, tactile = _csv(args.tasks), _csv(args.tactile)
     seeds = [int(s) for s in _csv(args.seeds)]
     settings = StudySettings.preset(args.size) if args.size else None
+    if args.videos is not None:
+        from dataclasses import replace
+
+        from tacimag.models.validation import check_int
+
+        check_int("videos", args.videos, 0)
+        base = settings or StudySettings.preset("quick" if args.preset == "paper" else args.preset)
+        settings = replace(base, videos=args.videos)
     units = build_plan(args.out, tasks, tactile, seeds, args.preset, settings)
     if args.plan_out:
         from tacimag.models.checkpoint import write_json
@@ -737,6 +745,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True)
     p.add_argument("--jobs", type=int, default=1,
                    help="local executor: independent units run side by side")
+    p.add_argument("--videos", type=int,
+                   help="rollout videos per evaluation (default: the size's; 0 on a machine "
+                        "without imageio-ffmpeg)")
     p.add_argument("--executor", choices=["local", "ray"], default="local",
                    help="where units run: local subprocesses (default) or Ray tasks "
                         '(pip install "tacimag[ray]"; docs/scale.md)')

@@ -86,17 +86,18 @@ class DeviceProfile:
         if not all(isinstance(x, (int, float)) and x > 0 and x < float("inf") for x in numbers):
             raise ValueError(f"{where}: every timing must be a positive finite number")
 
-    def save(self, path: str | Path) -> Path:
+    def save(self, path: str | Path, benches: dict | None = None) -> Path:
+        """Write the profile (and, under ``benches``, the bench rows it was made from)."""
         from tacimag.models.checkpoint import write_json
 
-        write_json(asdict(self), path)
+        write_json({**asdict(self), **({"benches": benches} if benches else {})}, path)
         return Path(path)
 
 
 def measure_profile(preset: str = "quick", device: str = "cpu", task: str = "pih"
-                    ) -> DeviceProfile:
+                    ) -> tuple[DeviceProfile, dict]:
     """Run the benches that a study's cost depends on, on this machine (minutes at the
-    paper preset on a CPU)."""
+    paper preset on a CPU). Returns the profile and the benches' rows."""
     import os
 
     import torch
@@ -107,11 +108,11 @@ def measure_profile(preset: str = "quick", device: str = "cpu", task: str = "pih
 
     sim = bench_sim(task, preset, steps=100)
     imagination = bench_imagination(presets=(preset,), device=device)
-    policy = bench_policy(presets=(preset,), device=device)
+    policy = bench_policy(presets=(preset,), device=device, ddpm=False)  # DDIM is the query
     name = (torch.cuda.get_device_name(0) if torch.device(device).type == "cuda"
             else f"CPU, {os.cpu_count()} cores, {torch.get_num_threads()} torch threads")
     now = datetime.now(timezone.utc).isoformat(timespec="seconds")
-    return DeviceProfile(
+    profile = DeviceProfile(
         device=name, preset=preset, sim_steps_per_s=sim["env_steps_per_s"],
         imagination_step_s={r["modality"]: r["train_step_ms_fp32"] / 1e3 for r in imagination},
         imagination_b64_s={r["modality"]: r["ddim_latency_ms_b64"] / 1e3 for r in imagination},
@@ -121,6 +122,7 @@ def measure_profile(preset: str = "quick", device: str = "cpu", task: str = "pih
         policy_batch=policy[0]["batch_size"],
         measured=f"{now}, {platform.node()}, tacimag bench profile --preset {preset} "
                  f"--device {device} (sim: {task})")
+    return profile, {"sim": sim, "imagination": imagination, "policy": policy}
 
 
 def _option(command: list[str], name: str, default: float) -> float:

@@ -105,9 +105,10 @@ def _precomputed(policy: DiffusionPolicy, batch: dict, preset: str) -> tuple[Dif
 
 
 def bench_one(tactile: str, preset: str = "quick", train_repeats: int = 3,
-              query_repeats: int = 10, device: str = "cpu") -> dict:
+              query_repeats: int = 10, device: str = "cpu", ddpm: bool = True) -> dict:
     """Training step at the preset's batch and batch-1 queries of one configuration,
-    on ``device`` (the batch-1 queries with one torch thread where that is the CPU)."""
+    on ``device`` (the batch-1 queries with one torch thread where that is the CPU);
+    ``ddpm=False`` skips the 100-step DDPM query (None in the row)."""
     policy = _policy(tactile, preset).to(device)
     batch = _obs(policy, policy.config.batch_size, preset)
     trained, precompute_ms = policy, None
@@ -142,19 +143,21 @@ def bench_one(tactile: str, preset: str = "quick", train_repeats: int = 3,
     try:
         row["query_ms_ddim10"] = 1e3 * median_seconds(lambda: policy.predict_actions(one),
                                                  query_repeats, device=device)
-        ddpm_policy = copy.copy(policy)
-        ddpm_policy.sampler = DDPMScheduler.from_config(policy.noise_scheduler.config)
-        row["query_ms_ddpm100"] = 1e3 * median_seconds(
-            lambda: ddpm_policy.predict_actions(one, num_steps=100), max(3, query_repeats // 3),
-            device=device)
+        row["query_ms_ddpm100"] = None
+        if ddpm:
+            ddpm_policy = copy.copy(policy)
+            ddpm_policy.sampler = DDPMScheduler.from_config(policy.noise_scheduler.config)
+            row["query_ms_ddpm100"] = 1e3 * median_seconds(
+                lambda: ddpm_policy.predict_actions(one, num_steps=100),
+                max(3, query_repeats // 3), device=device)
     finally:
         torch.set_num_threads(threads)
     return row
 
 
-def bench_policy(tactiles=tuple(TACTILE_CONFIGS), presets=("quick",), device: str = "cpu"
-                 ) -> list[dict]:
-    return [bench_one(t, p, device=device) for p in presets for t in tactiles]
+def bench_policy(tactiles=tuple(TACTILE_CONFIGS), presets=("quick",), device: str = "cpu",
+                 ddpm: bool = True) -> list[dict]:
+    return [bench_one(t, p, device=device, ddpm=ddpm) for p in presets for t in tactiles]
 
 
 def format_bench_policy(rows: list[dict]) -> str:
