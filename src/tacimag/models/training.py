@@ -128,9 +128,10 @@ def run_training(model: nn.Module, out_dir: str | Path, identity: dict, settings
     """
     out_dir = Path(out_dir)
     device = resolve_device(settings.device)
-    check_run_folder(out_dir, identity)
     accelerator = Accelerator(mixed_precision=settings.mixed_precision,
                               cpu=device.type == "cpu")
+    if accelerator.is_main_process:
+        check_run_folder(out_dir, identity)
     parameters = [p for p in model.parameters() if p.requires_grad]
     optimizer = make_optimizer(parameters, settings.lr, settings.weight_decay)
     lr_schedule = get_cosine_schedule_with_warmup(optimizer, settings.warmup_steps, settings.steps)
@@ -139,6 +140,7 @@ def run_training(model: nn.Module, out_dir: str | Path, identity: dict, settings
     start_step = 0
     if accelerator.is_main_process:
         prune_checkpoints(out_dir, settings.keep_checkpoints)  # what a killed run left
+    accelerator.wait_for_everyone()  # the others read the folder once the main one has
     state_dir = latest_training_state(out_dir)
     if state_dir is not None:
         meta = read_json(state_dir / "state.json")
@@ -151,7 +153,10 @@ def run_training(model: nn.Module, out_dir: str | Path, identity: dict, settings
     elif accelerator.is_main_process:
         write_json(identity, out_dir / "run.json")
 
-    prepared, optimizer = accelerator.prepare(model, optimizer)
+    # the model is not wrapped for DistributedDataParallel: its loss is not its forward, so
+    # the processes of `accelerate launch` average their gradients explicitly instead
+    model.to(accelerator.device)
+    optimizer = accelerator.prepare(optimizer)
     log_path = out_dir / "log.jsonl"
     if accelerator.is_main_process:
         truncate_log(log_path, start_step)
@@ -164,8 +169,10 @@ def run_training(model: nn.Module, out_dir: str | Path, identity: dict, settings
         batch = sample_batch(rng)
         generator = torch.Generator().manual_seed(int(rng.integers(2**62)))
         with accelerator.autocast():
-            loss = accelerator.unwrap_model(prepared).compute_loss(batch, generator=generator)
+            loss = model.compute_loss(batch, generator=generator)
         accelerator.backward(loss)
+        if accelerator.num_processes > 1:
+            average_gradients(parameters)
         optimizer.step()
         kill_point("train.step")
         lr_schedule.step()
@@ -201,7 +208,25 @@ def run_training(model: nn.Module, out_dir: str | Path, identity: dict, settings
                 export=partial(export, ema.averaged_model(model), done),
             )
     bar.close()
+    accelerator.wait_for_everyone()  # the last checkpoint is written when any process returns
     return out_dir
+
+
+def average_gradients(parameters: list[nn.Parameter]) -> None:
+    """Replace each gradient by its mean over the processes of a distributed run (one
+    all-reduce of all gradients flattened; a parameter without one counts as zero), so
+    that every process takes the same step: the processes stay identical, each having
+    drawn its own batch (an effective batch of processes x batch size)."""
+    import torch.distributed as dist
+
+    grads = [p.grad if p.grad is not None else torch.zeros_like(p) for p in parameters]
+    flat = torch.cat([g.reshape(-1) for g in grads])
+    dist.all_reduce(flat)
+    flat /= dist.get_world_size()
+    offset = 0
+    for p, g in zip(parameters, grads):
+        p.grad = flat[offset:offset + g.numel()].view_as(g).clone()
+        offset += g.numel()
 
 
 def truncate_log(log_path: Path, step: int) -> None:
