@@ -340,30 +340,12 @@ def cmd_study(args) -> int:
         write_json(plan_json(units), args.plan_out)
         print(f"wrote the plan ({len(units)} units) to {args.plan_out}")
     if args.dry_run:
-        from tacimag.evaluation.cost import (
-            DeviceProfile,
-            format_costs,
-            measured_unit_costs,
-            unit_costs,
-        )
+        from tacimag.evaluation.cost import plan_costs
 
         done = finished_units(Path(args.out), units)
-        if args.profile:
-            profile = DeviceProfile.load(args.profile)
-            if profile.preset != args.preset:
-                raise ValueError(f"{args.profile}: profiled at the {profile.preset} preset, "
-                                 f"the study is at {args.preset}")
-            costs, source = unit_costs(units, profile), f"{profile.device}, {args.profile}"
-        else:
-            costs = measured_unit_costs(units, args.preset)
-            source = "as units of earlier studies took, two side by side on 2 CPU cores"
+        costs, summary = plan_costs(units, done, args.preset, args.profile)
         print(format_plan(units, done, costs))
-        if costs is None:
-            print(f"no cost estimate at the {args.preset} preset without a device profile: "
-                  f"measure one with tacimag bench profile --preset {args.preset} --out FILE, "
-                  "then --profile FILE")
-        else:
-            print(format_costs(units, costs, done, source))
+        print(summary)
         return 0
     if args.profile:
         raise ValueError("--profile is for --dry-run (a study's cost before it runs)")

@@ -198,3 +198,24 @@ def format_costs(units: list, costs: dict[str, float], done: set[str], source: s
     lines.append("  wall time with N units side by side (N GPUs or CPU slots): "
                  + ", ".join(walls))
     return "\n".join(lines)
+
+
+def plan_costs(units: list, done: set[str], preset: str, profile_path: str | None = None
+               ) -> tuple[dict[str, float] | None, str]:
+    """Each unit's estimated seconds (None where nothing can cost them) and the dry run's
+    summary: from the device profile at ``profile_path``, else (quick preset) from what
+    the units of earlier studies took."""
+    if profile_path:
+        profile = DeviceProfile.load(profile_path)
+        if profile.preset != preset:
+            raise ValueError(f"{profile_path}: profiled at the {profile.preset} preset, the "
+                             f"study is at {preset}")
+        costs = unit_costs(units, profile)
+        return costs, format_costs(units, costs, done, f"{profile.device}, {profile_path}")
+    costs = measured_unit_costs(units, preset)
+    if costs is None:
+        return None, (f"no cost estimate at the {preset} preset without a device profile: "
+                      f"measure one with tacimag bench profile --preset {preset} --out FILE, "
+                      "then --profile FILE")
+    return costs, format_costs(units, costs, done, "as units of earlier studies took, two "
+                                                   "side by side on 2 CPU cores")
