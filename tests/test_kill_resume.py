@@ -177,15 +177,20 @@ def evaluation(run_dir: Path) -> dict:
             if k not in ("run", "videos", "duration_s", JSON_SEAL)}
 
 
-def test_study_killed_mid_unit_reruns_to_the_same_results(tmp_path, refs):
-    # the uninterrupted run's evaluation, as the study's but without its video; in the
-    # background, on the core the single-threaded study leaves free
+def reference_evaluation(tmp_path: Path, refs: Path) -> tuple[subprocess.Popen, Path]:
+    """The uninterrupted run's evaluation, as a study's but without its video, started in
+    the background (on the core a single-threaded study leaves free), and its log."""
     log = tmp_path / "reference-evaluate.log"
     with open(log, "w") as out:
         reference = subprocess.Popen(
             [sys.executable, "-m", "tacimag.cli", "evaluate", "--run", str(refs / "policy"),
              "--checkpoints", "1", "--inits", "2", "--workers", "1", "--videos", "0"],
             stdout=out, stderr=subprocess.STDOUT)
+    return reference, log
+
+
+def test_study_killed_mid_unit_reruns_to_the_same_results(tmp_path, refs):
+    reference, log = reference_evaluation(tmp_path, refs)
     try:
         root = tmp_path / "study"
         # the policy unit, and the study with it, die writing the policy's last checkpoint
@@ -249,12 +254,7 @@ def test_study_on_ray_with_its_driver_killed_reruns_to_the_local_results(tmp_pat
     pytest.importorskip("ray")
     import time
 
-    log = tmp_path / "reference-evaluate.log"
-    with open(log, "w") as out:
-        reference = subprocess.Popen(
-            [sys.executable, "-m", "tacimag.cli", "evaluate", "--run", str(refs / "policy"),
-             "--checkpoints", "1", "--inits", "2", "--workers", "1", "--videos", "0"],
-            stdout=out, stderr=subprocess.STDOUT)
+    reference, log = reference_evaluation(tmp_path, refs)
     root = tmp_path / "study"
     command = [sys.executable, "-m", "tacimag.cli", "study", *STUDY, "--out", str(root),
                "--executor", "ray"]
