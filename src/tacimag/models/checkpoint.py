@@ -197,15 +197,6 @@ def load_optimizer(optimizer: torch.optim.Optimizer, tensors: dict[str, torch.Te
         index, key = name.split(".", 1)
         state.setdefault(int(index), {})[key] = value
     optimizer.load_state_dict({"state": state, "param_groups": meta["param_groups"]})
-    # the moments in their parameter's memory layout (channels-last convolutions), as a
-    # fresh run makes them: the fused step then does the same arithmetic after a resume
-    for group in optimizer.param_groups:
-        for param in group["params"]:
-            entry = optimizer.state.get(param, {})
-            for key, value in entry.items():
-                if (torch.is_tensor(value) and value.shape == param.shape
-                        and value.stride() != param.stride()):
-                    entry[key] = torch.empty_like(param, dtype=value.dtype).copy_(value)
 
 
 def save_training_state(folder: Path, step: int, tensors: dict[str, torch.Tensor], meta: dict,

@@ -136,9 +136,6 @@ class DiffusionPolicy(nn.Module):
         # cameras that see different things do not share weights)
         self.camera_encoders = nn.ModuleList(
             make_image_encoder(config.encoder, config.pool) for _ in spec.camera_keys)
-        # the images reach them channels-last (a permuted (B, H, W, 3) batch): weights in
-        # the same layout spare oneDNN a reorder per convolution (BENCHMARKS.md, train step)
-        self.camera_encoders.to(memory_format=torch.channels_last)
         self.crops = []
         for shape in spec.camera_shapes:
             h, w = config.image_size or shape
