@@ -18,7 +18,8 @@ def profile(**changes) -> DeviceProfile:
                   imagination_step_s={"tacff": 0.05, "tacrgb": 0.1},
                   imagination_b64_s={"tacff": 0.2, "tacrgb": 0.4}, imagination_batch=64,
                   policy_step_s={"vision": 0.02, "ff_real": 0.03, "ff_imag": 0.04},
-                  query_s={"vision": 0.01, "ff_real": 0.01, "ff_imag": 0.02}, policy_batch=64)
+                  query_s={"vision": 0.01, "ff_real": 0.01, "ff_imag": 0.02}, policy_batch=64,
+                  cpu_cores=16)
     return DeviceProfile(**{**fields, **changes})
 
 
@@ -35,6 +36,9 @@ def test_each_unit_costs_what_its_model_says():
     per_step = 1 / 100 + 0.02 / PolicyConfig.preset("quick", "ff_imag").n_action_steps
     assert costs["evaluate:pih:ff_imag:seed0"] == pytest.approx(10 * steps * per_step / 2)
     assert set(costs) == {u.id for u in units}
+    # workers beyond the machine's cores do not run at once
+    few_cores = unit_costs(units, profile(cpu_cores=1))
+    assert few_cores["collect:pih"] == pytest.approx(2 * costs["collect:pih"])
 
     text = format_costs(units, costs, {"collect:pih"}, "test")
     total = sum(c for uid, c in costs.items() if uid != "collect:pih")

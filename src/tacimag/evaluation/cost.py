@@ -12,21 +12,24 @@ machine, measured there by ``tacimag bench profile --preset P [--device D]
 ``query_s``                 {configuration: s per batch-1 policy query}
 ``imagination_batch``,      the batch sizes those steps were timed at
 ``policy_batch``
+``cpu_cores``               the machine's cores (rollout workers beyond them
+                            do not run at once)
 ==========================  ==================================================
 
 :func:`unit_costs` turns a plan (``study.build_plan``) into seconds per unit:
 
 ================  ============================================================
-collect           episodes x max episode steps / sim rate / workers
+collect           episodes x max episode steps / sim rate / parallel workers
 imagination       steps x step time x (batch / profiled batch)
 eval-imagination  frames x samples / 64 x the 64-frame imagination time
 policy            steps x step time x (batch / profiled batch)
 evaluate          rollouts x max episode steps x (1 / sim rate + query time /
-                  actions per query) / workers
+                  actions per query) / parallel workers
 report            10 s
 ================  ============================================================
 
-Collection and evaluation are upper bounds (episodes that succeed end early);
+Parallel workers: the unit's ``--workers``, at most the profiled machine's
+cores. Collection and evaluation are upper bounds (episodes that succeed end early);
 a step's time is taken as proportional to its batch, which holds on a CPU and
 overstates a GPU's cost for a smaller batch. ``study --dry-run --profile`` prints
 the costs and the wall time with 1 to 16 units side by side
@@ -58,6 +61,7 @@ class DeviceProfile:
     policy_step_s: dict[str, float]
     query_s: dict[str, float]
     policy_batch: int
+    cpu_cores: int
     measured: str = ""  # when, where and by which command
 
     @classmethod
@@ -80,7 +84,7 @@ class DeviceProfile:
         return profile
 
     def check(self, where: str = "device profile") -> None:
-        numbers = [self.sim_steps_per_s, self.imagination_batch, self.policy_batch,
+        numbers = [self.sim_steps_per_s, self.imagination_batch, self.policy_batch, self.cpu_cores,
                    *self.imagination_step_s.values(), *self.imagination_b64_s.values(),
                    *self.policy_step_s.values(), *self.query_s.values()]
         if not all(isinstance(x, (int, float)) and x > 0 and x < float("inf") for x in numbers):
@@ -119,7 +123,7 @@ def measure_profile(preset: str = "quick", device: str = "cpu", task: str = "pih
         imagination_batch=imagination[0]["batch_size"],
         policy_step_s={r["tactile"]: r["train_step_ms"] / 1e3 for r in policy},
         query_s={r["tactile"]: r["query_ms_ddim10"] / 1e3 for r in policy},
-        policy_batch=policy[0]["batch_size"],
+        policy_batch=policy[0]["batch_size"], cpu_cores=os.cpu_count() or 1,
         measured=f"{now}, {platform.node()}, tacimag bench profile --preset {preset} "
                  f"--device {device} (sim: {task})")
     return profile, {"sim": sim, "imagination": imagination, "policy": policy}
@@ -127,6 +131,10 @@ def measure_profile(preset: str = "quick", device: str = "cpu", task: str = "pih
 
 def _option(command: list[str], name: str, default: float) -> float:
     return float(command[command.index(name) + 1]) if name in command else default
+
+
+def _workers(command: list[str], profile: DeviceProfile) -> float:
+    return min(_option(command, "--workers", 1), profile.cpu_cores)
 
 
 def unit_costs(units: list, profile: DeviceProfile) -> dict[str, float]:
@@ -146,8 +154,7 @@ def unit_costs(units: list, profile: DeviceProfile) -> dict[str, float]:
         task = parts[1]
         max_steps = TASKS[task].max_episode_steps
         if unit.kind == "collect":
-            workers = _option(command, "--workers", 1)
-            costs[unit.id] = unit.work * max_steps * sim_step / workers
+            costs[unit.id] = unit.work * max_steps * sim_step / _workers(command, profile)
         elif unit.kind == "imagination":
             modality = parts[2]
             batch = _option(command, "--batch-size",
@@ -164,7 +171,7 @@ def unit_costs(units: list, profile: DeviceProfile) -> dict[str, float]:
         elif unit.kind == "evaluate":
             per_query = PolicyConfig.preset(profile.preset, parts[2]).n_action_steps
             step = sim_step + profile.query_s[parts[2]] / per_query
-            costs[unit.id] = unit.work * max_steps * step / _option(command, "--workers", 1)
+            costs[unit.id] = unit.work * max_steps * step / _workers(command, profile)
         else:
             raise ValueError(f"no cost model for a {unit.kind!r} unit")
     return costs
