@@ -53,7 +53,8 @@ def test_tiny_study_survives_a_kill_and_completes(tmp_path, capsys):
     # the dry run lists the same units the run executed, all done now
     capsys.readouterr()
     assert main(["study", *ARGS, "--out", str(root), "--dry-run"]) == 0
-    listed = [line.split("] ", 1)[1].split("  (")[0] for line in
+    # "[done] <id>  ~<cost>  (after ...)": the id ends at the first double space
+    listed = [line.split("] ", 1)[1].split("  ")[0] for line in
               capsys.readouterr().out.splitlines() if line.startswith("[")]
     assert listed == [u.id for u in units]
     assert finished_units(root, units) == set(listed)
