@@ -371,3 +371,31 @@ def test_roughness_tells_a_textured_field_from_a_smooth_one_at_the_same_force():
     assert errors["total_normal_mae_n"] == pytest.approx(0.0, abs=1e-12)
     assert errors["roughness_mae"] == pytest.approx(rough[1] - rough[0])
     assert M.force_field_errors(dimpled[None], dimpled[None])["roughness_mae"] == 0.0
+
+
+def test_the_nn_baseline_reads_the_tracking_error_when_the_model_does(tmp_path):
+    """A query pressed by 3 mm, nearer in position to an unpressed training frame: the
+    neighbour is the pressed frame with the tracking error, the unpressed one without."""
+    from tacimag.data.frames import load_frames
+    from tacimag.data.store import EpisodeStore
+    from tacimag.evaluation.fidelity import nearest_neighbour_baseline
+
+    store = EpisodeStore.create(str(tmp_path / "d.zarr"), {"task": "x", "action_dim": 6})
+    image = np.full((2, 16, 16, 3), 90, np.uint8)
+    quat = np.tile(np.array([1, 0, 0, 0], np.float32), (2, 1))
+    for y, press, force in ((0.0, 0.0, 0.0), (0.010, 0.003, 0.1)):  # unpressed, pressed
+        pos = np.tile(np.array([0.0, y, 0.0], np.float32), (2, 1))
+        store.add_episode({"rgb_wrist": image, "ee_pos": pos, "ee_quat": quat,
+                           "ee_target_pos": pos + np.array([0.0, press, 0.0], np.float32),
+                           "tactile_ff": np.full((2, 10, 14, 3), force, np.float32),
+                           "action": np.zeros((2, 6), np.float32)})
+    keys = ("ee_pos", "ee_quat", "ee_target_pos")
+    train = load_frames(store, ["tactile_ff"], [0, 1])
+    query = {"rgb_wrist": image[:1], "ee_quat": quat[:1],
+             "ee_pos": np.array([[0.0, 0.003, 0.0]], np.float32),
+             "ee_target_pos": np.array([[0.0, 0.006, 0.0]], np.float32)}
+    pressed, _ = nearest_neighbour_baseline(store, "rgb_wrist", keys, train, query,
+                                            "tactile_ff", with_tracking_error=True)
+    unpressed, _ = nearest_neighbour_baseline(store, "rgb_wrist", keys, train, query,
+                                              "tactile_ff")
+    assert float(pressed.max()) == pytest.approx(0.1) and float(unpressed.max()) == 0.0

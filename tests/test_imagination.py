@@ -252,3 +252,62 @@ def test_a_residual_force_field_model_diffuses_the_deviation_from_the_training_m
     assert float(scaled.background.abs().max()) == 0.0
     with pytest.raises(ValueError, match="force_field_target"):
         tiny_config(force_field_target="centred").validate()
+
+
+def test_a_model_reads_the_tracking_error_where_the_data_has_it(data, tmp_path):
+    """ee_target_pos - ee_pos is a feature of its own, over its std; off, or without
+    ee_target_pos in the data, or in a model saved before it, the state is as before."""
+    from tacimag.data.frames import load_frames, split_episodes
+    from tacimag.imagination.model import ImaginationSpec
+
+    rng = np.random.default_rng(3)
+    store = EpisodeStore.create(str(tmp_path / "target.zarr"),
+                                {"task": "synthetic", "action_dim": 6, "camera": "wrist"})
+    for _ in range(4):
+        ep = synthetic_store(str(tmp_path / "one.zarr"), 1, seed=int(rng.integers(99))).episode(0)
+        shutil.rmtree(tmp_path / "one.zarr")
+        offset = rng.normal(0.0, 0.002, ep["ee_pos"].shape).astype(np.float32)  # ~2 mm
+        store.add_episode({**{k: ep[k] for k in ("rgb_wrist", "ee_pos", "ee_quat", "tactile_ff",
+                                                 "action")},
+                           "ee_target_pos": ep["ee_pos"] + offset})
+    config = tiny_config(steps=2, val_every=2, checkpoint_every=2)
+    model = load_pretrained(train_imagination(store.path, str(tmp_path / "m"), config,
+                                              progress=False))
+    spec = model.spec
+    assert spec.state_keys == ("ee_pos", "ee_quat", "ee_target_pos")
+    train_ids, _ = split_episodes(len(store), config.val_fraction, config.seed)
+    frames = load_frames(store, ["ee_pos", "ee_target_pos"], train_ids)
+    error = frames["ee_target_pos"] - frames["ee_pos"]
+    np.testing.assert_allclose(spec.tracking_error_scale, error.std(0), rtol=1e-4)
+    assert spec.conditioning_state_dim == spec.state_dim + 3 == 13
+    # the MLP reads the error over its std, beside the min-max-normalised state keys
+    obs = {k: torch.from_numpy(np.asarray(store.episode(0)[k][:3]))
+           for k in ("ee_pos", "ee_quat", "ee_target_pos")}
+    state = torch.cat([obs[k] for k in spec.state_keys] + [obs["ee_target_pos"] - obs["ee_pos"]],
+                      -1)
+    normalized = model.normalize_state(state)
+    np.testing.assert_allclose(normalized[:, 10:].numpy(),
+                               (state[:, 10:] / torch.tensor(spec.tracking_error_scale)).numpy(),
+                               rtol=1e-5)
+    # a 1 mm change of the target alone changes the conditioning
+    shifted = {**obs, "ee_target_pos": obs["ee_target_pos"] + 0.001}
+    images = {"rgb_wrist": torch.from_numpy(np.asarray(store.episode(0)["rgb_wrist"][:3]))}
+    model.eval()
+    assert not torch.allclose(model.condition({**images, **obs}),
+                              model.condition({**images, **shifted}))
+    # switched off, the model reads the state keys only
+    off = load_pretrained(train_imagination(store.path, str(tmp_path / "off"),
+                                            tiny_config(steps=2, val_every=2, checkpoint_every=2,
+                                                        tracking_error=False), progress=False))
+    assert off.spec.tracking_error_scale is None and off.spec.conditioning_state_dim == 10
+    # without ee_target_pos in the data (the module's store), likewise
+    assert load_pretrained(train_imagination(data, str(tmp_path / "no-target"), config,
+                                             progress=False)).spec.tracking_error_scale is None
+    # saved before the option: neither config nor spec names it, and neither reads it
+    saved = model.config.to_dict()
+    del saved["tracking_error"]
+    assert ImaginationConfig.from_dict(saved).tracking_error is False
+    old_spec = {k: v for k, v in spec.to_dict().items() if k != "tracking_error_scale"}
+    assert ImaginationSpec.from_dict(old_spec).tracking_error_scale is None
+    with pytest.raises(ValueError, match="tracking_error"):
+        tiny_config(tracking_error="yes").validate()

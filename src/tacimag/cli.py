@@ -261,6 +261,10 @@ def cmd_train_imagination(args) -> int:
         overrides["prediction_type"] = args.prediction_type
     if args.force_field_target:
         overrides["force_field_target"] = args.force_field_target
+    if args.tracking_error is not None:
+        overrides["tracking_error"] = args.tracking_error
+    if args.pool:
+        overrides["pool"] = args.pool
     if args.camera:
         overrides["camera"] = args.camera
     if args.batch_size is not None:
@@ -608,6 +612,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--force-field-target", choices=["scaled", "residual"],
                    help="TacFF: diffuse the scaled field (default) or its deviation from "
                         "the training frames' mean field")
+    p.add_argument("--tracking-error", action=argparse.BooleanOptionalAction, default=None,
+                   help="condition on ee_target_pos - ee_pos where the data has both "
+                        "(default: on)")
+    p.add_argument("--pool", choices=["mean", "spatial_softmax"],
+                   help="how the camera encoder ends (default: mean)")
     p.add_argument("--checkpoint-every", type=int,
                    help="steps between checkpoints, which a rerun resumes from")
     add_device_argument(p)

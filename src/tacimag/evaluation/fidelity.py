@@ -31,11 +31,16 @@ import cv2
 import numpy as np
 import torch
 
-from tacimag.data.frames import load_frames, split_episodes, state_vector
+from tacimag.data.frames import load_frames, split_episodes
 from tacimag.data.store import DatasetError, EpisodeStore
 from tacimag.evaluation.video import force_field_image
 from tacimag.imagination import metrics
-from tacimag.imagination.model import ImaginedSamples, TactileImagination, check_num_steps
+from tacimag.imagination.model import (
+    ImaginedSamples,
+    TactileImagination,
+    check_num_steps,
+    conditioning_state,
+)
 from tacimag.imagination.pretrained import load_pretrained, read_model_config
 from tacimag.imagination.train import sensor_background
 from tacimag.models.checkpoint import CheckpointError, write_json
@@ -154,7 +159,8 @@ def denoising_figure(model: TactileImagination, obs: dict, real: np.ndarray, see
 def nearest_neighbour_baseline(store: EpisodeStore, camera_key: str, state_keys, train: dict,
                                frames: dict, target_key: str,
                                max_train: int = metrics.DEFAULT_NN_MAX_TRAIN,
-                               image_size: int = metrics.DEFAULT_NN_IMAGE_SIZE
+                               image_size: int = metrics.DEFAULT_NN_IMAGE_SIZE,
+                               with_tracking_error: bool = False
                                ) -> tuple[np.ndarray, dict]:
     """The nearest-neighbour baseline's prediction of the evaluated ``frames``.
 
@@ -162,6 +168,8 @@ def nearest_neighbour_baseline(store: EpisodeStore, camera_key: str, state_keys,
     (and its ``episode`` / ``t`` columns). At most ``max_train`` of its frames,
     evenly spaced, are used; only their camera images (downsampled to
     ``image_size`` grey at once) and proprioception are read, episode by episode.
+    The proprioception is the model's (``imagination.model.conditioning_state``:
+    the state keys, and the tracking error ``with_tracking_error``).
     See :func:`tacimag.imagination.metrics.nearest_neighbour_index` for the distance.
     """
     state_keys = tuple(state_keys)
@@ -174,11 +182,12 @@ def nearest_neighbour_baseline(store: EpisodeStore, camera_key: str, state_keys,
         ep = store.episode(int(episodes[a]), keys=[camera_key, *state_keys])
         rows = steps[a:b]
         greys.append(metrics.downsample_grey(np.asarray(ep[camera_key])[rows], image_size))
-        states.append(state_vector({k: np.asarray(ep[k])[rows] for k in state_keys}, state_keys))
+        states.append(conditioning_state({k: np.asarray(ep[k])[rows] for k in state_keys},
+                                         state_keys, with_tracking_error))
     prediction, info = metrics.nearest_neighbour_predictions(
         np.concatenate(greys), np.concatenate(states), train[target_key][keep],
-        frames[camera_key], state_vector(frames, state_keys), image_size=image_size,
-        max_train=None)
+        frames[camera_key], conditioning_state(frames, state_keys, with_tracking_error),
+        image_size=image_size, max_train=None)
     info["n_train_episodes"] = len(np.unique(train["episode"]))
     return prediction, info
 
@@ -366,8 +375,9 @@ def evaluate_imagination(model_dir: str, data: str, split: str = "val", out: str
     train_mean = train_target.astype(np.float32).mean(axis=0)
     if spec.modality == "tacrgb":
         train_mean = np.round(train_mean).astype(np.uint8)
-    nn_prediction, nn_info = nearest_neighbour_baseline(store, spec.camera_key, spec.state_keys,
-                                                        train, frames, spec.target_key)
+    nn_prediction, nn_info = nearest_neighbour_baseline(
+        store, spec.camera_key, spec.state_keys, train, frames, spec.target_key,
+        with_tracking_error=spec.tracking_error_scale is not None)
     report = metrics.fidelity_report(spec.modality, real, imagined, background=background,
                                      train_mean=train_mean, nn_prediction=nn_prediction,
                                      nn_info=nn_info)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field, replace
 
+from tacimag.models.encoders import POOLS
 from tacimag.models.validation import (
     check_diffusion_fields,
     check_float,
@@ -31,6 +32,8 @@ class ImaginationConfig:
             camera recorded in the dataset (wrist for contact tasks, front for
             sorting).
         encoder: ``small`` (CPU) or ``resnet18`` (ResNet-18 with GroupNorm).
+        pool: how the image encoder ends: ``mean`` (global average; the default)
+            or ``spatial_softmax`` (keypoints: keeps where things are).
         crop: random-crop size (training) / centre-crop (inference), as a
             fraction of the camera image side.
         n_obs_steps: observation steps conditioned on (the paper uses 1).
@@ -51,6 +54,14 @@ class ImaginationConfig:
             that deviation: a model whose output is 0 predicts the training mean,
             which on a task held in the grasp from the first step, ``pih``, is a
             strong floor).
+        tracking_error: also condition on the controller's tracking error,
+            ``ee_target_pos - ee_pos`` over its per-axis std (where the data has
+            both keys; ``imagination.model.tracking_error``). On ``pih`` the
+            press it measures sets the pad's total normal force (4-8 N while the
+            peg is pushed on a wall), which the min-max-normalised positions hide:
+            without it the model's total normal force was no better than the
+            training mean (0.61 against 0.63 N MAE on contact frames), with it
+            0.26 N (docs/results.md, section 15).
         num_train_timesteps / num_inference_steps: DDPM steps / DDIM steps.
         steps, batch_size, lr, weight_decay, warmup_steps, ema_power,
         mixed_precision (``no`` | ``bf16``), val_every, checkpoint_every,
@@ -61,6 +72,7 @@ class ImaginationConfig:
     modality: str = "tacff"
     camera: str | None = None
     encoder: str = "small"
+    pool: str = "mean"
     crop: float = 0.9
     n_obs_steps: int = 1
     block_channels: tuple[int, ...] = (32, 64)
@@ -69,6 +81,7 @@ class ImaginationConfig:
     tacrgb_unshuffle: int = 4
     prediction_type: str = "sample"
     force_field_target: str = "scaled"
+    tracking_error: bool = True
     num_train_timesteps: int = 100
     num_inference_steps: int = 10
     state_embed_dim: int = 64
@@ -119,6 +132,10 @@ class ImaginationConfig:
         if self.force_field_target not in ("residual", "scaled"):
             raise ValueError(f"force_field_target must be 'residual' or 'scaled', got "
                              f"{self.force_field_target!r}")
+        if self.pool not in POOLS:
+            raise ValueError(f"pool must be one of {POOLS}, got {self.pool!r}")
+        if not isinstance(self.tracking_error, bool):
+            raise ValueError(f"tracking_error must be true or false, got {self.tracking_error!r}")
         if self.n_obs_steps != 1:
             raise ValueError("only n_obs_steps=1 (the paper's setting) is implemented")
         if self.mixed_precision not in ("no", "bf16"):
@@ -142,6 +159,7 @@ class ImaginationConfig:
     def from_dict(cls, data: dict) -> ImaginationConfig:
         from tacimag.models.checkpoint import config_from_dict
 
-        # saved before the option existed: those models diffused the scaled field
-        data = {"force_field_target": "scaled", **data}
+        # saved before the options existed: those models diffused the scaled field,
+        # pooled the image by its mean and read no tracking error
+        data = {"force_field_target": "scaled", "pool": "mean", "tracking_error": False, **data}
         return config_from_dict(cls, data, ("block_channels", "tacrgb_size"))

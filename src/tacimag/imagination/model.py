@@ -6,7 +6,8 @@ time step (the paper's setting, one observation step)::
 
     camera image (H x W x 3, uint8) --crop--> image encoder ----------\\
                                                                         +--> cond (B, D)
-    proprio (ee_pos ++ ee_quat (++ gripper)) --min-max--> MLP --------/
+    proprio (ee_pos ++ ee_quat (++ ee_target_pos) (++ gripper)) --min-max--\\
+    tracking error (ee_target_pos - ee_pos) --over its std--------------+-> MLP
                                                                         |
     x_K ~ N(0, I) --> [ U-Net(x_k, k, cond) -> DDIM step ] x 10 --> x_0 --> un-normalise
                                                                         |
@@ -33,6 +34,7 @@ import torch.nn.functional as F
 from diffusers import DDIMScheduler, DDPMScheduler
 from torch import nn
 
+from tacimag.data.frames import state_vector
 from tacimag.imagination.config import DATASET_KEY, ImaginationConfig
 from tacimag.imagination.metrics import DEFAULT_CONTACT_NORMAL_N, contact_probability
 from tacimag.models.encoders import crop_images, make_image_encoder, uint8_to_unit
@@ -53,6 +55,9 @@ class ImaginationSpec:
     state_max: tuple[float, ...]
     tactile_shape: tuple[int, int, int]  # the dataset's per-step tactile shape
     tactile_scale: tuple[float, ...]  # TacFF: per channel (N); TacRGB: one value (0..255 units)
+    # per-axis std (m) of the controller's tracking error over the training frames; None:
+    # the model does not read it (config off, no ee_target_pos, or saved before it existed)
+    tracking_error_scale: tuple[float, float, float] | None = None
 
     @property
     def state_dim(self) -> int:
@@ -61,6 +66,11 @@ class ImaginationSpec:
     @property
     def target_key(self) -> str:
         return DATASET_KEY[self.modality]
+
+    @property
+    def conditioning_state_dim(self) -> int:
+        """Width of the state the MLP reads: the state keys, plus 3 with the tracking error."""
+        return self.state_dim + (0 if self.tracking_error_scale is None else 3)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -71,10 +81,46 @@ class ImaginationSpec:
         return cls(**values)
 
 
+TRACKING_KEYS = ("ee_target_pos", "ee_pos")  # tracking error = the first minus the second
+
+
+def tracking_error(frames: dict) -> np.ndarray:
+    """(N, 3) float32 m: the commanded TCP position minus the measured one.
+
+    Under the simulator's (and most arms') impedance control, this offset is what
+    pushes on a contact: a TCP held back by the rim while its target runs ahead
+    is pressing. Its few millimetres vanish beside the workspace-wide range that
+    min-max normalises ``ee_pos`` and ``ee_target_pos`` by, so the model reads it
+    as a feature of its own.
+    """
+    target, measured = (np.asarray(frames[k], dtype=np.float32) for k in TRACKING_KEYS)
+    return (target - measured).reshape(len(target), 3)
+
+
+def conditioning_state(frames: dict, state_keys: tuple[str, ...], with_tracking_error: bool
+                       ) -> np.ndarray:
+    """(N, D) float32, un-normalised: the state keys as :func:`state_vector`, then
+    (``with_tracking_error``) the tracking error.
+
+    What a model conditions on besides the camera (``with_tracking_error`` when
+    its spec has a ``tracking_error_scale``); the nearest-neighbour baseline reads
+    the same.
+    """
+    state = state_vector(frames, state_keys)
+    if not with_tracking_error:
+        return state
+    return np.concatenate([state, tracking_error(frames)], axis=1).astype(np.float32)
+
+
 def fit_spec(task: str, modality: str, camera_key: str, state_keys: tuple[str, ...],
-             frames: dict[str, np.ndarray], state: np.ndarray, background: np.ndarray | None
-             ) -> ImaginationSpec:
-    """Normalisation statistics from the training frames."""
+             frames: dict[str, np.ndarray], state: np.ndarray, background: np.ndarray | None,
+             with_tracking_error: bool = False) -> ImaginationSpec:
+    """Normalisation statistics from the training frames.
+
+    ``with_tracking_error``: the model also reads ``ee_target_pos - ee_pos``
+    (:func:`tracking_error`), scaled by its per-axis std over ``frames``; ignored
+    where ``state_keys`` lack either key.
+    """
     target = frames[DATASET_KEY[modality]]
     if modality == "tacff":
         # background: None, or the per-cell mean field (rows, cols, 3) of a residual target
@@ -84,6 +130,10 @@ def fit_spec(task: str, modality: str, camera_key: str, state_keys: tuple[str, .
         deviation = np.abs(target.astype(np.float32) - background.astype(np.float32))
         scale = np.array([np.percentile(deviation, 99.9)])
     scale = np.maximum(scale, 1e-6 if modality == "tacff" else 1.0)
+    tracking_scale = None
+    if with_tracking_error and all(k in state_keys for k in TRACKING_KEYS):
+        # floor: 0.1 mm, so that a store whose target never leaves the TCP does not blow up
+        tracking_scale = tuple(float(v) for v in np.maximum(tracking_error(frames).std(0), 1e-4))
     return ImaginationSpec(
         task=task, modality=modality, camera_key=camera_key,
         camera_shape=tuple(int(v) for v in frames[camera_key].shape[1:3]),
@@ -92,6 +142,7 @@ def fit_spec(task: str, modality: str, camera_key: str, state_keys: tuple[str, .
         state_max=tuple(float(v) for v in state.max(axis=0)),
         tactile_shape=tuple(int(v) for v in target.shape[1:]),
         tactile_scale=tuple(float(v) for v in scale),
+        tracking_error_scale=tracking_scale,
     )
 
 
@@ -142,9 +193,9 @@ class TactileImagination(nn.Module):
         super().__init__()
         config.validate()
         self.config, self.spec = config, spec
-        self.encoder = make_image_encoder(config.encoder)
+        self.encoder = make_image_encoder(config.encoder, config.pool)
         self.state_mlp = nn.Sequential(
-            nn.Linear(spec.state_dim, config.state_embed_dim), nn.Mish(),
+            nn.Linear(spec.conditioning_state_dim, config.state_embed_dim), nn.Mish(),
             nn.Linear(config.state_embed_dim, config.state_embed_dim),
         )
         cond_dim = self.encoder.out_dim + config.state_embed_dim
@@ -165,6 +216,9 @@ class TactileImagination(nn.Module):
         self.register_buffer("state_min", torch.tensor(spec.state_min, dtype=torch.float32))
         self.register_buffer("state_max", torch.tensor(spec.state_max, dtype=torch.float32))
         self.register_buffer("tactile_scale", torch.tensor(spec.tactile_scale, dtype=torch.float32))
+        if spec.tracking_error_scale is not None:
+            self.register_buffer("tracking_error_scale",
+                                 torch.tensor(spec.tracking_error_scale, dtype=torch.float32))
         bg = torch.zeros(self.target_chw)
         if spec.modality == "tacff" and background is not None:
             # a residual target: the training frames' per-cell mean field, (rows, cols, 3) N
@@ -187,8 +241,16 @@ class TactileImagination(nn.Module):
                              antialias=True)
 
     def normalize_state(self, state: torch.Tensor) -> torch.Tensor:
+        """(B, conditioning_state_dim) as :func:`conditioning_state` -> the MLP's input:
+        the state keys min-max to [-1, 1], the tracking error over its std."""
+        d = self.spec.state_dim
         span = (self.state_max - self.state_min).clamp_min(1e-6)
-        return (2.0 * (state - self.state_min) / span - 1.0).clamp(-1.5, 1.5)
+        out = (2.0 * (state[:, :d] - self.state_min) / span - 1.0).clamp(-1.5, 1.5)
+        if self.spec.tracking_error_scale is None:
+            return out
+        # clamped far out: a policy's wound-up target (up to 20 mm) must not swamp the MLP
+        error = (state[:, d:] / self.tracking_error_scale).clamp(-10.0, 10.0)
+        return torch.cat([out, error], dim=-1)
 
     def normalize_target(self, tactile: torch.Tensor) -> torch.Tensor:
         """Dataset tactile (B, *tactile_shape) -> diffused target (B, C, h, w)."""
@@ -213,8 +275,11 @@ class TactileImagination(nn.Module):
         """obs: camera (B, H, W, 3) uint8 and the state keys -> cond (B, D)."""
         images = uint8_to_unit(obs[self.spec.camera_key].to(self.state_min.device))
         images = crop_images(images, self.crop, train=train, generator=generator)
-        state = torch.cat([obs[k].reshape(len(images), -1).float() for k in self.spec.state_keys],
-                          dim=-1).to(images.device)
+        parts = [obs[k].reshape(len(images), -1).float() for k in self.spec.state_keys]
+        if self.spec.tracking_error_scale is not None:
+            target, measured = (obs[k].reshape(len(images), 3).float() for k in TRACKING_KEYS)
+            parts.append(target - measured)
+        state = torch.cat(parts, dim=-1).to(images.device)
         return torch.cat([self.encoder(images), self.state_mlp(self.normalize_state(state))], -1)
 
     # ------------------------------------------------------------ training

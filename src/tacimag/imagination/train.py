@@ -54,7 +54,8 @@ def prepare_data(data: str, config: ImaginationConfig) -> dict:
     elif config.force_field_target == "residual":
         background = train[target_key].mean(axis=0)  # (rows, cols, 3) N
     spec = fit_spec(store.attrs.get("task", "unknown"), config.modality, camera, keys_state, train,
-                    state_vector(train, keys_state), background)
+                    state_vector(train, keys_state), background,
+                    with_tracking_error=config.tracking_error)
 
     def tensors(frames):
         return {k: torch.from_numpy(np.ascontiguousarray(frames[k])) for k in keys}
