@@ -61,7 +61,7 @@ class ImaginationConfig:
             peg is pushed on a wall), which the min-max-normalised positions hide:
             without it the model's total normal force was no better than the
             training mean (0.61 against 0.63 N MAE on contact frames), with it
-            0.26 N (docs/results.md, section 15).
+            0.25 N (docs/results.md, section 15).
         num_train_timesteps / num_inference_steps: DDPM steps / DDIM steps.
         steps, batch_size, lr, weight_decay, warmup_steps, ema_power,
         mixed_precision (``no`` | ``bf16``), val_every, checkpoint_every,
