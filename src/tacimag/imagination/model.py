@@ -84,8 +84,9 @@ class ImaginationSpec:
 TRACKING_KEYS = ("ee_target_pos", "ee_pos")  # tracking error = the first minus the second
 
 
-def tracking_error(frames: dict) -> np.ndarray:
-    """(N, 3) float32 m: the commanded TCP position minus the measured one.
+def tracking_error(frames: dict):
+    """(N, 3) m: the commanded TCP position minus the measured one, from numpy
+    arrays or torch tensors (returned as the same kind).
 
     Under the simulator's (and most arms') impedance control, this offset is what
     pushes on a contact: a TCP held back by the rim while its target runs ahead
@@ -93,7 +94,7 @@ def tracking_error(frames: dict) -> np.ndarray:
     min-max normalises ``ee_pos`` and ``ee_target_pos`` by, so the model reads it
     as a feature of its own.
     """
-    target, measured = (np.asarray(frames[k], dtype=np.float32) for k in TRACKING_KEYS)
+    target, measured = (frames[k] for k in TRACKING_KEYS)
     return (target - measured).reshape(len(target), 3)
 
 
@@ -133,7 +134,8 @@ def fit_spec(task: str, modality: str, camera_key: str, state_keys: tuple[str, .
     tracking_scale = None
     if with_tracking_error and all(k in state_keys for k in TRACKING_KEYS):
         # floor: 0.1 mm, so that a store whose target never leaves the TCP does not blow up
-        tracking_scale = tuple(float(v) for v in np.maximum(tracking_error(frames).std(0), 1e-4))
+        error = np.asarray(tracking_error(frames), dtype=np.float32)
+        tracking_scale = tuple(float(v) for v in np.maximum(error.std(0), 1e-4))
     return ImaginationSpec(
         task=task, modality=modality, camera_key=camera_key,
         camera_shape=tuple(int(v) for v in frames[camera_key].shape[1:3]),
@@ -277,8 +279,7 @@ class TactileImagination(nn.Module):
         images = crop_images(images, self.crop, train=train, generator=generator)
         parts = [obs[k].reshape(len(images), -1).float() for k in self.spec.state_keys]
         if self.spec.tracking_error_scale is not None:
-            target, measured = (obs[k].reshape(len(images), 3).float() for k in TRACKING_KEYS)
-            parts.append(target - measured)
+            parts.append(tracking_error(obs).float())
         state = torch.cat(parts, dim=-1).to(images.device)
         return torch.cat([self.encoder(images), self.state_mlp(self.normalize_state(state))], -1)
 
