@@ -15,11 +15,18 @@ cross-validation) from that observation to the decision:
   held-out accuracy (a blind guess: the larger class's share).
 
 A linear probe is a lower bound on what a policy's encoder can read.
+``--imagination MODEL`` adds the stage-1 model's imagined tactile as one more
+"sensor", imagined from the same frame's cameras and proprioception: whether
+imagination carries the decision that real touch carries (it can carry only
+what its inputs show). ``--first-seed`` moves the episodes' seeds off those of
+the model's training store (``collect --seed 0`` uses 0..N-1).
 ``--after K`` probes the observation K steps after the first touch instead,
 against the correction still needed then: whether the cue lasts while the
 expert corrects, or shows in the one frame of the touch only.
 
     python scripts/decision_probe.py --task pih --episodes 300 [--after 3]
+    python scripts/decision_probe.py --task pih --episodes 200 --first-seed 50000 \
+        --imagination runs/imag-pih
 """
 
 from __future__ import annotations
@@ -31,6 +38,9 @@ import numpy as np
 from tacimag.sim import make
 
 SENSORS = ("rgb_wrist", "rgb_front", "tactile_ff", "tactile_rgb")
+# proprioception the policies observe: the controller's target minus the TCP (both
+# observed), which the stage-1 model reads as its tracking error
+TRACKING = "ee_target_pos - ee_pos"
 INSERTION = ("pih", "usb", "plug")
 SORTING = ("sorting", "sorting_blind")
 
@@ -43,17 +53,23 @@ def needed_correction(env) -> np.ndarray:
     return task.port_mouth(env)[0][:2] - task.plug_tip(env)[0][:2]
 
 
-def record(task: str, episodes: int, after: int = 0) -> tuple[dict[str, np.ndarray], np.ndarray]:
-    """Observations at the decision and the decision: (sensor -> (N, D), (N, k)).
+def record(task: str, episodes: int, after: int = 0, first_seed: int = 0,
+           raw_keys: tuple[str, ...] = ()
+           ) -> tuple[dict[str, np.ndarray], np.ndarray, dict[str, np.ndarray]]:
+    """Observations at the decision, the decision, and the raw frames:
+    (sensor -> (N, D), (N, k), key -> (N, ...)).
+
+    ``raw_keys`` (an imagination model's inputs) are kept as observed, unflattened.
 
     With ``after`` > 0 (insertion tasks): the observation that many steps after
     the decision, and the correction still needed then; episodes whose
     correction is over by then are left out.
     """
     env = make(task)
-    observed = {key: [] for key in SENSORS}
+    observed = {key: [] for key in SENSORS + (TRACKING,)}
+    raw = {key: [] for key in raw_keys}
     decisions = []
-    for seed in range(episodes):
+    for seed in range(first_seed, first_seed + episodes):
         obs, _ = env.reset(seed=seed)
         expert = env.task.expert(env, np.random.default_rng(seed))
         since = None  # steps since the decision
@@ -76,10 +92,14 @@ def record(task: str, episodes: int, after: int = 0) -> tuple[dict[str, np.ndarr
             if decided:
                 for key in SENSORS:
                     observed[key].append(obs[key].astype(np.float32).ravel())
+                observed[TRACKING].append((obs["ee_target_pos"] - obs["ee_pos"]).astype(np.float32))
+                for key in raw_keys:
+                    raw[key].append(np.array(obs[key]))
                 decisions.append(decision)
                 break
     env.close()
-    return {k: np.array(v) for k, v in observed.items()}, np.array(decisions)
+    return ({k: np.array(v) for k, v in observed.items()}, np.array(decisions),
+            {k: np.stack(v) for k, v in raw.items()})
 
 
 def ridge_predictions(features: np.ndarray, targets: np.ndarray, lam: float = 100.0,
@@ -106,21 +126,38 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=300)
     parser.add_argument("--after", type=int, default=0,
                         help="insertion tasks: probe this many steps after the first touch")
+    parser.add_argument("--first-seed", type=int, default=0,
+                        help="seed of the first episode (keep clear of a model's training store)")
+    parser.add_argument("--imagination", metavar="MODEL",
+                        help="also probe this stage-1 model's imagined tactile")
     args = parser.parse_args()
-    observed, decisions = record(args.task, args.episodes, args.after)
+    model = None
+    if args.imagination:
+        from tacimag.imagination.pretrained import load_pretrained
+
+        model = load_pretrained(args.imagination)
+    inputs = model.required_keys if model is not None else ()
+    observed, decisions, raw = record(args.task, args.episodes, args.after, args.first_seed,
+                                      inputs)
     print(f"{args.task}: {len(decisions)} decisions from {args.episodes} expert episodes")
-    for key in SENSORS:
+    sensors = SENSORS + (TRACKING,)
+    if model is not None:
+        imagined = model.imagine_dataset(raw, samples=1, seed=0)[:, 0]
+        name = f"imagined {model.spec.modality}"
+        observed[name] = imagined.reshape(len(imagined), -1).astype(np.float32)
+        sensors += (name,)
+    for key in sensors:
         predicted = ridge_predictions(observed[key], decisions)
         if args.task in INSERTION:
             cosine = (predicted * decisions).sum(1) / (
                 np.linalg.norm(predicted, axis=1) * np.linalg.norm(decisions, axis=1) + 1e-12)
             angle = np.degrees(np.arccos(np.clip(cosine, -1.0, 1.0)))
-            print(f"  {key:12s} median angle error {np.median(angle):5.1f} deg, "
+            print(f"  {key:22s} median angle error {np.median(angle):5.1f} deg, "
                   f"within 45 deg {np.mean(angle < 45):.2f}")
         else:
             accuracy = np.mean(np.sign(predicted[:, 0]) == decisions[:, 0])
             majority = max(np.mean(decisions[:, 0] > 0), np.mean(decisions[:, 0] < 0))
-            print(f"  {key:12s} identity accuracy {accuracy:.2f} (majority class {majority:.2f})")
+            print(f"  {key:22s} identity accuracy {accuracy:.2f} (majority class {majority:.2f})")
 
 
 if __name__ == "__main__":
