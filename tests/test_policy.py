@@ -163,6 +163,47 @@ def test_real_tactile_policy_does_read_the_sensor(runs):
         runner.act(obs)
 
 
+def test_real_touch_feeds_an_imagined_policy_the_sensor(runs):
+    # the diagnostic of ``evaluate --real-touch``: the ff_imag policy now reads
+    # tactile_ff from the observation (a NaN there is refused) and no imagination runs
+    runner = PolicyRunner.load(runs["ff_imag"], real_touch=True)
+    assert runner.policy.tactile.reads == ("tactile_ff",)
+    env = make("pih")
+    obs, _ = env.reset(seed=9)
+    action = runner.act(obs)
+    assert np.all(np.isfinite(action))
+    seen = runner.last_tactile
+    np.testing.assert_allclose(seen, obs["tactile_ff"], rtol=0, atol=1e-6)
+    poisoned = PoisonedTactileEnv(make("pih"))
+    obs, _ = poisoned.reset(seed=9)
+    runner.reset()
+    with pytest.raises(ValueError, match="NaN"):
+        runner.act(obs)
+
+
+def test_real_touch_is_refused_for_a_run_that_imagines_nothing(runs):
+    for tactile in ("vision", "ff_real"):
+        with pytest.raises(ValueError, match="not an \\*_imag run"):
+            load_policy(runs[tactile], real_touch=True)
+
+
+def test_evaluate_with_real_touch_writes_its_own_file(runs, tmp_path):
+    import shutil
+
+    from tacimag.evaluation.rollout import evaluate_policy
+
+    run = tmp_path / "ff_imag"
+    shutil.copytree(runs["ff_imag"], run)
+    report = evaluate_policy(str(run), checkpoints=1, inits=1, workers=1, videos=0,
+                             progress=False, device="cpu", real_touch=True)
+    assert report["tactile_feed"] == "real" and report["n_rollouts"] == 1
+    assert (run / "eval-real-touch.json").is_file()
+    assert not (run / "eval.json").exists()  # the configuration's own result is untouched
+    with pytest.raises(ValueError, match="not an \\*_imag run"):
+        evaluate_policy(runs["vision"], checkpoints=1, inits=1, workers=1, videos=0,
+                        progress=False, device="cpu", real_touch=True)
+
+
 def test_action_chunking_executes_the_first_8_of_16_from_the_current_step(runs):
     runner = PolicyRunner.load(runs["vision"])
     calls = []

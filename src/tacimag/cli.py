@@ -477,7 +477,8 @@ def cmd_evaluate(args) -> int:
     from tacimag.evaluation.rollout import evaluate_policy, format_eval
 
     report = evaluate_policy(args.run, checkpoints=args.checkpoints, inits=args.inits,
-                             workers=args.workers, videos=args.videos, device=args.device)
+                             workers=args.workers, videos=args.videos, device=args.device,
+                             real_touch=args.real_touch)
     if args.json:
         print(json.dumps({k: v for k, v in report.items() if k != "rollouts"}, indent=2))
     else:
@@ -690,6 +691,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=2)
     p.add_argument("--videos", type=int, default=2)
     p.add_argument("--json", action="store_true")
+    p.add_argument("--real-touch", action="store_true",
+                   help="*_imag runs: feed the policy the measured touch instead of its "
+                        "imagination (a diagnostic; writes eval-real-touch.json)")
     add_device_argument(p)
     p.set_defaults(func=cmd_evaluate)
 

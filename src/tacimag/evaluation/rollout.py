@@ -7,6 +7,13 @@ parallel worker processes. Success is the task's own test. ``eval.json`` holds
 every rollout's outcome, the mean success with its 95% Wilson interval, and a
 few rollout videos show the cameras and the tactile stream the policy saw
 (real or imagined).
+
+``real_touch`` (``*_imag`` runs, ``tacimag evaluate --real-touch``) rolls the
+policy out fed the sensor's measured signal instead of its imagination, a
+diagnostic that separates what the imagination's errors cost from what the
+policy learned. It writes ``eval-real-touch.json`` (``"tactile_feed": "real"``)
+and its videos to ``eval-real-touch/``, never the run's ``eval.json``, which
+the report reads as the configuration's result.
 """
 
 from __future__ import annotations
@@ -59,7 +66,9 @@ def rollout(runner, env, init_seed: int, record: bool = False) -> dict:
         action = runner.act(obs)
         if record:
             extra = None
-            if runner.policy.config.source == "imagined" and runner.last_tactile is not None:
+            # an imagined source reads no tactile key (one fed real touch reads the sensor's)
+            imagined = runner.policy.config.source == "imagined" and not runner.policy.tactile.reads
+            if imagined and runner.last_tactile is not None:
                 extra = {f"imagined {tactile_key}": runner.last_tactile}
             frames.append(compose_frame(obs, extra_panels=extra))
         obs, _, terminated, truncated, info = env.step(action)
@@ -71,13 +80,13 @@ def rollout(runner, env, init_seed: int, record: bool = False) -> dict:
 
 
 def _init_worker(run_dir: str, task: str, preset: str, sim_overrides: dict,
-                 device: str = "cpu") -> None:
+                 device: str = "cpu", real_touch: bool = False) -> None:
     import torch
 
     import tacimag.sim as sim
 
     torch.set_num_threads(1)  # one process per core
-    _worker_state.update(run_dir=run_dir, runners={}, device=device,
+    _worker_state.update(run_dir=run_dir, runners={}, device=device, real_touch=real_touch,
                          env=sim.make(task, preset=preset, **sim_overrides))
 
 
@@ -88,7 +97,8 @@ def _worker_rollout(job: tuple[str, int, bool]) -> dict:
     runners = _worker_state["runners"]
     if weights not in runners:
         runners[weights] = PolicyRunner.load(_worker_state["run_dir"], weights,
-                                             device=_worker_state["device"])
+                                             device=_worker_state["device"],
+                                             real_touch=_worker_state["real_touch"])
     result = rollout(runners[weights], _worker_state["env"], init_seed, record)
     result["checkpoint"] = Path(weights).parent.name
     return result
@@ -96,13 +106,14 @@ def _worker_rollout(job: tuple[str, int, bool]) -> dict:
 
 def evaluate_policy(run_dir: str, checkpoints: int = 10, inits: int = 50, workers: int = 2,
                     videos: int = 2, out: str | None = None, progress: bool = True,
-                    device: str = "auto") -> dict:
+                    device: str = "auto", real_touch: bool = False) -> dict:
     from tacimag.checksum import sealed
     from tacimag.data.store import EpisodeStore
     from tacimag.evaluation.video import write_frames
     from tacimag.models.checkpoint import CheckpointError, write_json
     from tacimag.models.training import resolve_device
     from tacimag.models.validation import check_int
+    from tacimag.policy.config import TACTILE_CONFIGS
     from tacimag.policy.pretrained import policy_checkpoints, read_policy_config
     from tacimag.progress import ProgressBar
     from tacimag.sim.tasks import TASKS
@@ -112,6 +123,9 @@ def evaluate_policy(run_dir: str, checkpoints: int = 10, inits: int = 50, worker
         check_int(name, value, least)
     resolve_device(device)  # here, not in every worker
     meta = read_policy_config(run_dir)
+    if real_touch and TACTILE_CONFIGS.get(meta.get("tactile"), (None, None))[1] != "imagined":
+        raise ValueError(f"{run_dir}: --real-touch replaces an imagination; this run is "
+                         f"{meta.get('tactile')!r}, not an *_imag run")
     kept = policy_checkpoints(run_dir)
     if not kept:
         raise CheckpointError(f"{run_dir}: no policy checkpoints")
@@ -134,11 +148,12 @@ def evaluate_policy(run_dir: str, checkpoints: int = 10, inits: int = 50, worker
     results = []
     ctx = mp.get_context("spawn")
     with ctx.Pool(max(1, workers), initializer=_init_worker,
-                  initargs=(str(run_dir), task, "quick", overrides, device)) as pool:
+                  initargs=(str(run_dir), task, "quick", overrides, device, real_touch)) as pool:
         for result in ProgressBar(pool.imap(_worker_rollout, jobs), total=len(jobs),
                            desc=f"evaluate {meta['tactile']}", disable=not progress, unit="ep"):
             results.append(result)
-    out_dir = Path(out or run_dir) / "eval"
+    name = "eval-real-touch" if real_touch else "eval"
+    out_dir = Path(out or run_dir) / name
     out_dir.mkdir(parents=True, exist_ok=True)
     video_files = []
     for r in results:
@@ -154,9 +169,10 @@ def evaluate_policy(run_dir: str, checkpoints: int = 10, inits: int = 50, worker
         **summarise_rollouts(results, [w.parent.name for w in chosen]), "rollouts": results,
         "videos": video_files,
         "duration_s": time.time() - started,
+        **({"tactile_feed": "real"} if real_touch else {}),
     }
     # sealed: the report refuses a file whose numbers were edited or damaged since
-    write_json(sealed(report), Path(out or run_dir) / "eval.json")
+    write_json(sealed(report), Path(out or run_dir) / f"{name}.json")
     return report
 
 

@@ -71,9 +71,11 @@ class PolicyRunner:
 
     @classmethod
     def load(cls, run_dir: str | Path, weights: str | Path | None = None, seed: int = 0,
-             uncertainty_samples: int = 0, device: str = "cpu") -> PolicyRunner:
-        return cls(load_policy(run_dir, weights, device=device), seed=seed,
-                   uncertainty_samples=uncertainty_samples)
+             uncertainty_samples: int = 0, device: str = "cpu",
+             real_touch: bool = False) -> PolicyRunner:
+        """``real_touch``: an ``*_imag`` run fed the measured signal (``load_policy``)."""
+        return cls(load_policy(run_dir, weights, device=device, real_touch=real_touch),
+                   seed=seed, uncertainty_samples=uncertainty_samples)
 
     def reset(self, seed: int | None = None) -> None:
         if seed is not None:

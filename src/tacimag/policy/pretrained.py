@@ -87,9 +87,15 @@ def policy_checkpoints(run_dir: str | Path) -> list[Path]:
 
 
 def load_policy(run_dir: str | Path, weights: str | Path | None = None,
-                device: str = "cpu") -> DiffusionPolicy:
+                device: str = "cpu", real_touch: bool = False) -> DiffusionPolicy:
     """Load a policy (newest weights unless ``weights`` names a checkpoint's file) onto
-    ``device`` (``cpu``, ``cuda`` or ``auto``: ``models.training.resolve_device``)."""
+    ``device`` (``cpu``, ``cuda`` or ``auto``: ``models.training.resolve_device``).
+
+    ``real_touch`` (``*_imag`` runs only, a diagnostic): the policy is fed the
+    sensor's measured signal where it was trained on its imagination, so that a
+    rollout tells what the imagination's errors cost apart from what the policy
+    learned. The observations must then carry the tactile key.
+    """
     target = resolve_device(device)
     run_dir = Path(run_dir)
     meta = read_policy_config(run_dir)
@@ -98,8 +104,14 @@ def load_policy(run_dir: str | Path, weights: str | Path | None = None,
         spec = PolicySpec.from_dict(meta["spec"])
     except (KeyError, TypeError, ValueError) as exc:
         raise CheckpointError(f"{run_dir}/config.json: malformed ({exc})") from None
-    imagination = run_imagination(run_dir, meta) if config.source == "imagined" else None
-    source = make_tactile_source(config, str(imagination) if imagination else None)
+    if real_touch and config.source != "imagined":
+        raise ValueError(f"{run_dir}: real touch replaces an imagination; this run is "
+                         f"{config.tactile!r}, not an *_imag run")
+    if real_touch:
+        source = RealTactile(config.modality)
+    else:
+        imagination = run_imagination(run_dir, meta) if config.source == "imagined" else None
+        source = make_tactile_source(config, str(imagination) if imagination else None)
     policy = DiffusionPolicy(config, spec, source)
     path = Path(weights) if weights else run_dir / "policy.safetensors"
     tensors = read_tensors(path)
