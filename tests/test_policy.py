@@ -199,9 +199,46 @@ def test_evaluate_with_real_touch_writes_its_own_file(runs, tmp_path):
     assert report["tactile_feed"] == "real" and report["n_rollouts"] == 1
     assert (run / "eval-real-touch.json").is_file()
     assert not (run / "eval.json").exists()  # the configuration's own result is untouched
+    assert "imagination_at_rollout" not in report  # nothing was imagined
+    report = evaluate_policy(str(run), checkpoints=1, inits=1, workers=1, videos=0,
+                             progress=False, device="cpu")
+    assert "tactile_feed" not in report and (run / "eval.json").is_file()
+    queries = -(-report["rollouts"][0]["steps"] // 8)
+    assert report["imagination_at_rollout"]["n_frames"] == queries
     with pytest.raises(ValueError, match="not an \\*_imag run"):
         evaluate_policy(runs["vision"], checkpoints=1, inits=1, workers=1, videos=0,
                         progress=False, device="cpu", real_touch=True)
+
+
+@pytest.mark.parametrize("tactile", ["ff_imag", "rgb_imag"])
+def test_rollout_scores_the_imagination_at_every_query(runs, tactile):
+    from tacimag.evaluation.rollout import imagination_at_rollout
+
+    runner = PolicyRunner.load(runs[tactile])
+    env = make("pih")
+    result = rollout(runner, env, init_seed=3)
+    env.close()
+    # one pair per query: the runner queries when its queue of n_action_steps is empty
+    queries = -(-result["steps"] // runner.policy.config.n_action_steps)
+    assert len(result["imagination_pairs"]) == queries
+    summary = imagination_at_rollout(result["imagination_pairs"], runner.policy.tactile.modality)
+    assert summary["n_frames"] == queries
+    if tactile == "ff_imag":
+        real, imagined = result["imagination_pairs"][0]
+        assert real.shape == imagined.shape == (10, 14, 3)
+        assert not np.array_equal(real, imagined)  # the imagined frame, not the sensor's
+        assert summary["mae_n"] == pytest.approx(np.mean(
+            [np.abs(r - m).mean() for r, m in result["imagination_pairs"]]), rel=1e-5)
+        assert 0.0 <= summary["contact_accuracy"] <= 1.0
+    else:
+        assert -1.0 <= summary["ssim"] <= 1.0 and summary["psnr_db"] > 0
+
+
+def test_rollouts_of_other_policies_keep_no_imagination_pairs(runs):
+    runner = PolicyRunner.load(runs["ff_real"])
+    env = make("pih")
+    assert rollout(runner, env, init_seed=3)["imagination_pairs"] == []
+    env.close()
 
 
 def test_action_chunking_executes_the_first_8_of_16_from_the_current_step(runs):

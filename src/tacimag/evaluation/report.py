@@ -206,7 +206,8 @@ def _video_path(raw: str, seed_dir: Path) -> Path | None:
 _EVAL_KEYS = frozenset({"run", "task", "tactile", "checkpoints", "inits", "init_seeds",
                         "n_rollouts", "successes", "success_rate", "wilson95", "per_checkpoint",
                         "rollouts", "videos", "duration_s"})
-_EVAL_LATER_KEYS = frozenset({"milestones", "per_checkpoint_milestones", JSON_SEAL})
+_EVAL_LATER_KEYS = frozenset({"milestones", "per_checkpoint_milestones", "imagination_at_rollout",
+                              JSON_SEAL})
 _ROLLOUT_KEYS = frozenset({"init_seed", "success", "steps", "checkpoint"})
 _MILESTONE_KEYS = frozenset({"successes", "rate", "wilson95"})
 

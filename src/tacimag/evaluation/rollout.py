@@ -14,6 +14,15 @@ diagnostic that separates what the imagination's errors cost from what the
 policy learned. It writes ``eval-real-touch.json`` (``"tactile_feed": "real"``)
 and its videos to ``eval-real-touch/``, never the run's ``eval.json``, which
 the report reads as the configuration's result.
+
+An ``*_imag`` policy's evaluation also scores its imagination on the states the
+policy itself visits (``imagination_at_rollout``): at every query the frame it
+imagined is compared with what the simulator's sensor measured there, with the
+metrics of ``eval-imagination`` (TacFF: force cosine, MAE, total normal MAE,
+contact accuracy, roughness; TacRGB: SSIM, PSNR). ``eval-imagination`` scores
+the expert's held-out episodes; a policy drives elsewhere (it presses harder,
+winds the controller's target up), and this says how the imagination holds
+there.
 """
 
 from __future__ import annotations
@@ -22,6 +31,8 @@ import math
 import multiprocessing as mp
 import time
 from pathlib import Path
+
+import numpy as np
 
 INIT_SEED_BASE = 100_000
 _worker_state: dict = {}
@@ -54,29 +65,76 @@ def newcombe_interval(successes_a: int, n_a: int, successes_b: int, n_b: int,
 
 
 def rollout(runner, env, init_seed: int, record: bool = False) -> dict:
-    """One closed-loop episode from ``env.reset(seed=init_seed)``."""
+    """One closed-loop episode from ``env.reset(seed=init_seed)``.
+
+    Returns ``init_seed``, ``success``, ``steps``, ``milestones``, ``frames`` (the
+    recorded video frames) and ``imagination_pairs``: for a policy that imagines
+    its touch, per query the measured and the imagined tactile of that frame
+    (TacFF: two (10, 14, 3) arrays; TacRGB: their SSIM and PSNR, not the images).
+    """
     from tacimag.evaluation.video import compose_frame
+    from tacimag.imagination.config import DATASET_KEY
 
     obs, info = env.reset(seed=init_seed)
     runner.reset(seed=init_seed)
-    frames, steps = [], 0
-    tactile_key = runner.policy.tactile.modality
+    frames, pairs, steps = [], [], 0
+    modality = runner.policy.tactile.modality
+    # an imagined source reads no tactile key (one fed real touch reads the sensor's)
+    imagined = runner.policy.config.source == "imagined" and not runner.policy.tactile.reads
     while steps < env.max_episode_steps:
         steps += 1
+        queried = not getattr(runner, "queue", True)  # an empty queue: this act() queries
         action = runner.act(obs)
+        if imagined and queried and DATASET_KEY[modality] in obs:
+            pairs.append(_imagination_pair(obs[DATASET_KEY[modality]], runner.last_tactile,
+                                           modality))
         if record:
             extra = None
-            # an imagined source reads no tactile key (one fed real touch reads the sensor's)
-            imagined = runner.policy.config.source == "imagined" and not runner.policy.tactile.reads
             if imagined and runner.last_tactile is not None:
-                extra = {f"imagined {tactile_key}": runner.last_tactile}
+                extra = {f"imagined {modality}": runner.last_tactile}
             frames.append(compose_frame(obs, extra_panels=extra))
         obs, _, terminated, truncated, info = env.step(action)
         if terminated or truncated:
             break
     milestones = {k: bool(info.get(k, False)) for k in env.task.milestones(env)}
     return {"init_seed": init_seed, "success": bool(info["success"]), "steps": steps,
-            "milestones": milestones, "frames": frames}
+            "milestones": milestones, "frames": frames, "imagination_pairs": pairs}
+
+
+def _imagination_pair(real: np.ndarray, imagined: np.ndarray, modality: str) -> tuple:
+    """What a rollout keeps of one query's measured and imagined tactile frame."""
+    if modality == "tacff":
+        return np.asarray(real, np.float32), np.asarray(imagined, np.float32)
+    from tacimag.imagination import metrics
+
+    return (float(metrics.ssim_per_image(real, imagined)[0]),
+            float(metrics.psnr_per_image(real, imagined)[0]))
+
+
+def imagination_at_rollout(pairs: list[tuple], modality: str) -> dict:
+    """Fidelity of the imagination on the frames a policy queried at, over all rollouts.
+
+    pairs: the rollouts' ``imagination_pairs`` joined. TacFF: ``force_cosine``,
+    ``mae_n``, ``total_normal_mae_n``, ``contact_accuracy``, ``roughness_mae`` and
+    the real and imagined contact counts (``imagination.metrics``, as
+    ``eval-imagination`` defines them); TacRGB: mean ``ssim`` and ``psnr_db``.
+    Always ``n_frames``.
+    """
+    from tacimag.imagination import metrics
+
+    if not pairs:
+        return {"n_frames": 0}
+    if modality == "tacff":
+        real = np.stack([p[0] for p in pairs])
+        imagined = np.stack([p[1] for p in pairs])
+        errors = metrics.force_field_errors(real, imagined)
+        cosine = metrics.force_direction_cosine(real, imagined)["cosine"]
+        return {"force_cosine": cosine, **{k: errors[k] for k in (
+            "mae_n", "total_normal_mae_n", "contact_accuracy", "roughness_mae",
+            "n_contact_frames_real", "n_contact_frames_imagined", "n_frames")}}
+    values = np.array(pairs, dtype=np.float64)
+    return {"ssim": float(values[:, 0].mean()), "psnr_db": float(values[:, 1].mean()),
+            "n_frames": len(values)}
 
 
 def _init_worker(run_dir: str, task: str, preset: str, sim_overrides: dict,
@@ -162,6 +220,7 @@ def evaluate_policy(run_dir: str, checkpoints: int = 10, inits: int = 50, worker
             write_frames(r["frames"], path, fps=20, overwrite=True)
             video_files.append(str(path))
         r.pop("frames")
+    pairs = [pair for r in results for pair in r.pop("imagination_pairs")]
     report = {
         "run": str(Path(run_dir).resolve()), "task": task, "tactile": meta["tactile"],
         "checkpoints": [w.parent.name for w in chosen], "inits": inits,
@@ -171,6 +230,9 @@ def evaluate_policy(run_dir: str, checkpoints: int = 10, inits: int = 50, worker
         "duration_s": time.time() - started,
         **({"tactile_feed": "real"} if real_touch else {}),
     }
+    if TACTILE_CONFIGS[meta["tactile"]][1] == "imagined" and not real_touch:
+        report["imagination_at_rollout"] = imagination_at_rollout(
+            pairs, TACTILE_CONFIGS[meta["tactile"]][0])
     # sealed: the report refuses a file whose numbers were edited or damaged since
     write_json(sealed(report), Path(out or run_dir) / f"{name}.json")
     return report
