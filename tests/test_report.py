@@ -230,6 +230,30 @@ def test_missing_pieces_never_crash(tmp_path):
     assert "no policy evaluations yet" in format_report_summary(partial)
 
 
+def test_closed_loop_imagination_table_pools_the_seeds_frames(tmp_path):
+    root = tmp_path / "closed-loop"
+    scores = [{"force_cosine": 0.9, "mae_n": 0.004, "total_normal_mae_n": 0.3,
+               "contact_accuracy": 1.0, "n_frames": 30},
+              {"force_cosine": 0.6, "mae_n": 0.010, "total_normal_mae_n": 0.9,
+               "contact_accuracy": 0.5, "n_frames": 10}]
+    for seed, score in enumerate(scores):
+        folder = root / "pih" / "ff_imag" / f"seed{seed}"
+        folder.mkdir(parents=True)
+        ev = make_eval("pih", "ff_imag", 5, 10)
+        ev["imagination_at_rollout"] = score
+        (folder / "eval.json").write_text(json.dumps(ev))
+    (root / "study.json").write_text(json.dumps({"tasks": ["pih"], "tactile": ["ff_imag"],
+                                                 "seeds": [0, 1]}))
+    paths = write_report(root)
+    md = Path(paths["md"]).read_text()
+    assert not any("eval.json" in w for w in paths["warnings"])
+    row = md_row(md, "pih: policy rollouts")
+    # frame-weighted: (0.9 * 30 + 0.6 * 10) / 40 = 0.825; (0.3 * 30 + 0.9 * 10) / 40 = 0.45
+    assert "| 40 (2 seed(s)) |" in row and "| 0.825 |" in row and "| 0.450 |" in row
+    assert "| 0.0055 |" in row  # MAE (0.004 * 30 + 0.010 * 10) / 40
+    assert "| 0.875 |" in row  # contact accuracy (30 + 5) / 40
+
+
 def _edit(ev: dict, **changes) -> dict:
     return {**ev, **changes}
 

@@ -125,6 +125,8 @@ class SeedResult:
     duration_s: float
     videos: list[Path]
     milestones: dict[str, int] = field(default_factory=dict)  # name -> rollouts that reached it
+    # *_imag runs: the imagination against the sensor at the rollouts' queries
+    imagination_at_rollout: dict | None = None
 
 
 @dataclass
@@ -325,7 +327,9 @@ def _seed_result(seed: int, seed_dir: Path, ev: dict, warnings: list[str]) -> Se
         seed=seed, success_rate=float(ev["success_rate"]), successes=ev["successes"],
         n_rollouts=ev["n_rollouts"], checkpoints=len(ev["checkpoints"]), inits=ev["inits"],
         duration_s=float(ev["duration_s"]), videos=videos,
-        milestones={k: m["successes"] for k, m in ev.get("milestones", {}).items()})
+        milestones={k: m["successes"] for k, m in ev.get("milestones", {}).items()},
+        imagination_at_rollout=(ev.get("imagination_at_rollout")
+                                if isinstance(ev.get("imagination_at_rollout"), dict) else None))
 
 
 def read_study(study_dir: str | os.PathLike) -> Study:
@@ -972,6 +976,43 @@ def uncertainty_table(study: Study) -> Table | None:
                   "spread-error Spearman ↑", "Spearman, contact frames ↑"], rows, notes=notes)
 
 
+def rollout_fidelity_table(study: Study) -> Table | None:
+    """TacFF imagination on the policies' own rollouts beside the held-out episodes';
+    None when no evaluation scored it (``eval.json["imagination_at_rollout"]``)."""
+    metrics = (("force_cosine", "force cosine ↑", 3), ("mae_n", "MAE (N) ↓", 4),
+               ("total_normal_mae_n", "total normal MAE (N) ↓", 3),
+               ("contact_accuracy", "contact accuracy ↑", 3))
+    rows = []
+    for t in study.tasks:
+        cell = study.cells.get((t, IMAGINED_CONFIG["tacff"]))
+        scored = [s.imagination_at_rollout for s in (cell.seeds if cell else [])
+                  if s.imagination_at_rollout and s.imagination_at_rollout.get("n_frames")]
+        if not scored:
+            continue
+        frames = sum(x["n_frames"] for x in scored)
+        rollout_values = [sum(x[k] * x["n_frames"] for x in scored) / frames
+                          if all(_number(x.get(k)) is not None for x in scored) else None
+                          for k, _, _ in metrics]
+        rows.append([TCell(f"{t}: policy rollouts", kind="label"),
+                     TCell(f"{frames} ({len(scored)} seed(s))"),
+                     *[TCell(_num(v, d)) for v, (_, _, d) in zip(rollout_values, metrics)]])
+        held_out = (study.fidelity.get((t, "tacff")) or {}).get("model")
+        if isinstance(held_out, dict):
+            rows.append([TCell(f"{t}: held-out expert episodes", kind="label"),
+                         TCell(str((study.fidelity.get((t, "tacff")) or {}).get("n_frames", "?"))),
+                         *[TCell(_num(held_out.get(k), d)) for k, _, d in metrics]])
+    if not rows:
+        return None
+    notes = ["Policy rollouts: at every query of the ff_imag policy's evaluation rollouts, its "
+             "imagined frame against the simulator's sensor at that frame (tacimag evaluate), "
+             "frames pooled over seeds. Held-out: tacimag eval-imagination on the expert's "
+             "held-out episodes. A policy visits states the expert does not (it presses "
+             "harder, winds the controller's target up)."]
+    return Table("TacFF imagination where the policy drives (closed loop) and on held-out "
+                 "demonstrations.", ["Where", "frames", *[label for _, label, _ in metrics]],
+                 rows, notes=notes)
+
+
 # --------------------------------------------------------------------------- #
 # 4. Real vs imagined strips
 # --------------------------------------------------------------------------- #
@@ -1368,6 +1409,9 @@ def _build_sections(study: Study, *, videos_per_config: int) -> tuple[list[Secti
         calibration = uncertainty_table(study)
         if calibration is not None:
             s2.blocks.append(calibration)
+        closed_loop = rollout_fidelity_table(study)
+        if closed_loop is not None:
+            s2.blocks.append(closed_loop)
     else:
         s2.blocks.append(("text", "No tasks: no imagination models."))
     sections.append(s2)
