@@ -4,6 +4,7 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
+import torch
 
 from tacimag.checksum import sealed
 from tacimag.data.collect import collect
@@ -467,3 +468,43 @@ def test_a_policy_reads_only_the_proprioception_it_was_given(world, tmp_path):
         tiny_policy("vision", state_keys=("ee_pos",), rotation_actions="relative").validate()
     with pytest.raises(ValueError, match="state_keys must include it"):
         tiny_policy("vision", state_keys=("ee_quat", "ee_target_pos")).validate()
+
+
+def test_tactile_swap_moves_whole_elements_and_only_some_of_them():
+    from tacimag.policy.model import swap_tactile
+
+    # element i holds the value i at every step and cell: a swapped element is another's
+    tactile = torch.arange(256.0).reshape(256, 1, 1).expand(256, 2, 3).clone()
+    out = swap_tactile(tactile, 0.5, torch.Generator().manual_seed(0))
+    assert torch.equal(out, out[:, :1, :1].expand_as(out))  # all T steps and cells together
+    moved = (out[:, 0, 0] != tactile[:, 0, 0]).float().mean().item()
+    assert 0.35 < moved < 0.65, moved  # about half (a permutation may keep an element)
+    assert set(out[:, 0, 0].tolist()) <= set(range(256))  # values are the batch's own
+    unchanged = swap_tactile(tactile, 0.0, torch.Generator().manual_seed(0))
+    assert torch.equal(unchanged, tactile)
+
+
+def test_tactile_swap_changes_training_inputs_not_queries(world, tmp_path, monkeypatch):
+    from tacimag.policy import model as policy_model
+
+    run = train_policy(world["data"], str(tmp_path / "swap"),
+                       tiny_policy("ff_real", tactile_swap=0.5), progress=False)
+    policy = load_policy(run)
+    assert policy.config.tactile_swap == 0.5  # saved and loaded with the run
+    env = make("pih")
+    obs, _ = env.reset(seed=2)
+    env.close()
+    batch = {k: torch.as_tensor(np.stack([np.stack([obs[k]] * 2)] * 6))
+             for k in policy.observation_keys}  # (B=6, T=2, ...)
+    calls = []
+    real_swap = policy_model.swap_tactile
+    monkeypatch.setattr(policy_model, "swap_tactile",
+                        lambda t, f, g: calls.append(f) or real_swap(t, f, g))
+    policy.encode(batch, train=True, generator=torch.Generator().manual_seed(1))
+    _, seen = policy.encode(batch, train=False, return_tactile=True)
+    assert calls == [0.5]  # the training encode swaps; a query never does
+    assert torch.equal(seen, batch["tactile_ff"])
+    with pytest.raises(ValueError, match="tactile_swap"):
+        tiny_policy("vision", tactile_swap=0.5).validate()
+    with pytest.raises(ValueError, match="tactile_swap"):
+        tiny_policy("ff_imag", tactile_swap=1.0).validate()

@@ -457,7 +457,8 @@ def cmd_train_policy(args) -> int:
                                     tuple(args.image_size) if args.image_size else None),
                                    ("checkpoint_every", args.checkpoint_every),
                                    ("position_actions", args.position_actions),
-                                   ("rotation_actions", args.rotation_actions))
+                                   ("rotation_actions", args.rotation_actions),
+                                   ("tactile_swap", args.tactile_swap))
                  if v is not None}
     if args.checkpoint_every is not None:
         overrides["val_every"] = args.checkpoint_every
@@ -681,6 +682,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rotation-actions", choices=["delta", "relative"],
                    help="predict the env's turns (delta) or the commanded orientations "
                         "relative to the TCP's (relative)")
+    p.add_argument("--tactile-swap", type=float, metavar="FRACTION",
+                   help="give this fraction of every training batch another element's "
+                        "tactile input, against leaning on touch (default 0)")
     add_device_argument(p)
     p.set_defaults(func=cmd_train_policy)
 

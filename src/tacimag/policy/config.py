@@ -98,6 +98,16 @@ class PolicyConfig:
             frame); 0 runs the frozen model on every batch, as the paper's
             code does. Rollouts and deployment always imagine online, from
             cameras and proprioception only.
+        tactile_swap: the fraction of every training batch whose tactile input
+            is another batch element's (all its observation steps), so that the
+            policy cannot trust touch blindly; 0 (the default) swaps nothing.
+            The validation loss (the training loss on held-out episodes, random
+            crops and all) swaps too; rollouts never do. Measured on ``pih`` (docs/results.md,
+            section 16): ``ff_imag`` policies leaned on an imagined field that
+            carries nothing the camera does not and fell 20 points below
+            vision; with 0.5 they came back to vision's level (73% against
+            75% on two seeds) without going above it. Not measured on a task
+            where imagined touch helps (``sorting``), so off by default.
     Training:
         steps, batch_size, lr, weight_decay, warmup_steps, ema_power,
         mixed_precision, val_every, checkpoint_every, keep_checkpoints (the
@@ -124,6 +134,7 @@ class PolicyConfig:
     num_inference_steps: int = 10
     prediction_type: str = "sample"
     imagination_samples: int = 4
+    tactile_swap: float = 0.0
 
     steps: int = 2000
     batch_size: int = 64
@@ -211,6 +222,10 @@ class PolicyConfig:
                              f"{2 ** (len(self.down_dims) - 1)} for down_dims {self.down_dims}")
         if self.imagination_samples < 0:
             raise ValueError(f"imagination_samples must be >= 0, got {self.imagination_samples}")
+        if not 0.0 <= self.tactile_swap < 1.0:
+            raise ValueError(f"tactile_swap must be in [0, 1), got {self.tactile_swap}")
+        if self.tactile_swap and self.source == "none":
+            raise ValueError("tactile_swap needs a tactile input; --tactile vision has none")
         if self.prediction_type not in ("epsilon", "sample"):
             raise ValueError("prediction_type must be 'epsilon' or 'sample'")
         choices = {"force_field_input": ("asinh", "linear"),

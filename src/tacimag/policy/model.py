@@ -114,6 +114,21 @@ def resize_camera(camera: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
     return images.round_().clamp_(0, 255).to(torch.uint8).permute(0, 2, 3, 1).contiguous()
 
 
+def swap_tactile(tactile: torch.Tensor, fraction: float,
+                 generator: torch.Generator | None = None) -> torch.Tensor:
+    """(B, T, ...) tactile -> the same, with each batch element's replaced, with
+    probability ``fraction``, by the element a random permutation of the batch
+    maps it to (all T steps together; a permutation may map an element to
+    itself). The values stay the dataset's own; only their pairing with the
+    cameras and the actions breaks (``PolicyConfig.tactile_swap``).
+    """
+    b = tactile.shape[0]
+    swap = (torch.rand(b, generator=generator) < fraction).to(tactile.device)
+    donor = torch.randperm(b, generator=generator).to(tactile.device)
+    index = torch.where(swap, donor, torch.arange(b, device=tactile.device))
+    return tactile[index]
+
+
 def _minmax(x: torch.Tensor, low: torch.Tensor, high: torch.Tensor) -> torch.Tensor:
     return 2.0 * (x - low) / (high - low) - 1.0
 
@@ -197,6 +212,8 @@ class DiffusionPolicy(nn.Module):
             images = crop_images(uint8_to_unit(camera), crop, train=train, generator=generator)
             features.append(encoder(images))
         given = self.tactile(obs, generator)
+        if given is not None and train and self.config.tactile_swap > 0:
+            given = swap_tactile(given, self.config.tactile_swap, generator)
         if given is not None:
             tactile = given.reshape(b * t, *given.shape[2:])
             if self.spec.tactile_modality == "tacff":
