@@ -35,6 +35,7 @@ import argparse
 
 import numpy as np
 
+from tacimag.imagination.model import TRACKING_KEYS, tracking_error
 from tacimag.sim import make
 
 SENSORS = ("rgb_wrist", "rgb_front", "tactile_ff", "tactile_rgb")
@@ -92,7 +93,8 @@ def record(task: str, episodes: int, after: int = 0, first_seed: int = 0,
             if decided:
                 for key in SENSORS:
                     observed[key].append(obs[key].astype(np.float32).ravel())
-                observed[TRACKING].append((obs["ee_target_pos"] - obs["ee_pos"]).astype(np.float32))
+                observed[TRACKING].append(tracking_error(
+                    {k: np.asarray(obs[k], np.float32)[None] for k in TRACKING_KEYS})[0])
                 for key in raw_keys:
                     raw[key].append(np.array(obs[key]))
                 decisions.append(decision)

@@ -996,10 +996,11 @@ def rollout_fidelity_table(study: Study) -> Table | None:
         rows.append([TCell(f"{t}: policy rollouts", kind="label"),
                      TCell(f"{frames} ({len(scored)} seed(s))"),
                      *[TCell(_num(v, d)) for v, (_, _, d) in zip(rollout_values, metrics)]])
-        held_out = (study.fidelity.get((t, "tacff")) or {}).get("model")
+        fidelity = study.fidelity.get((t, "tacff")) or {}
+        held_out = fidelity.get("model")
         if isinstance(held_out, dict):
             rows.append([TCell(f"{t}: held-out expert episodes", kind="label"),
-                         TCell(str((study.fidelity.get((t, "tacff")) or {}).get("n_frames", "?"))),
+                         TCell(str(fidelity.get("n_frames", "?"))),
                          *[TCell(_num(held_out.get(k), d)) for k, _, d in metrics]])
     if not rows:
         return None

@@ -172,7 +172,11 @@ def evaluate_policy(run_dir: str, checkpoints: int = 10, inits: int = 50, worker
     from tacimag.models.training import resolve_device
     from tacimag.models.validation import check_int
     from tacimag.policy.config import TACTILE_CONFIGS
-    from tacimag.policy.pretrained import policy_checkpoints, read_policy_config
+    from tacimag.policy.pretrained import (
+        check_real_touch,
+        policy_checkpoints,
+        read_policy_config,
+    )
     from tacimag.progress import ProgressBar
     from tacimag.sim.tasks import TASKS
 
@@ -181,9 +185,8 @@ def evaluate_policy(run_dir: str, checkpoints: int = 10, inits: int = 50, worker
         check_int(name, value, least)
     resolve_device(device)  # here, not in every worker
     meta = read_policy_config(run_dir)
-    if real_touch and TACTILE_CONFIGS.get(meta.get("tactile"), (None, None))[1] != "imagined":
-        raise ValueError(f"{run_dir}: --real-touch replaces an imagination; this run is "
-                         f"{meta.get('tactile')!r}, not an *_imag run")
+    if real_touch:  # here, before the workers start
+        check_real_touch(run_dir, meta.get("tactile"))
     kept = policy_checkpoints(run_dir)
     if not kept:
         raise CheckpointError(f"{run_dir}: no policy checkpoints")

@@ -102,12 +102,13 @@ class PolicyConfig:
             is another batch element's (all its observation steps), so that the
             policy cannot trust touch blindly; 0 (the default) swaps nothing.
             The validation loss (the training loss on held-out episodes, random
-            crops and all) swaps too; rollouts never do. Measured on ``pih`` (docs/results.md,
-            section 16): ``ff_imag`` policies leaned on an imagined field that
-            carries nothing the camera does not and fell 20 points below
-            vision; with 0.5 they came back to vision's level (73% against
-            75% on two seeds) without going above it. Not measured on a task
-            where imagined touch helps (``sorting``), so off by default.
+            crops and all) swaps too; rollouts never do. Measured
+            (docs/results.md, section 16): on ``pih``, ``ff_imag`` policies
+            lean on an imagined field that carries nothing the camera does not
+            and fell 13 points below vision over six seeds; with 0.5 they came
+            back to vision's level (74% against 75% on two seeds) without going
+            above it. On ``sorting``, where imagined touch helps, 0.5 cost part
+            of the gain (47/60 -> 39/60, one seed), so it is off by default.
     Training:
         steps, batch_size, lr, weight_decay, warmup_steps, ema_power,
         mixed_precision, val_every, checkpoint_every, keep_checkpoints (the

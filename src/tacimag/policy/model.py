@@ -212,9 +212,9 @@ class DiffusionPolicy(nn.Module):
             images = crop_images(uint8_to_unit(camera), crop, train=train, generator=generator)
             features.append(encoder(images))
         given = self.tactile(obs, generator)
-        if given is not None and train and self.config.tactile_swap > 0:
-            given = swap_tactile(given, self.config.tactile_swap, generator)
         if given is not None:
+            if train and self.config.tactile_swap > 0:
+                given = swap_tactile(given, self.config.tactile_swap, generator)
             tactile = given.reshape(b * t, *given.shape[2:])
             if self.spec.tactile_modality == "tacff":
                 x = (tactile.float() - self.tactile_mean) / self.tactile_std

@@ -45,6 +45,14 @@ def make_tactile_source(config: PolicyConfig, imagination: str | None) -> Tactil
     return ImaginedTactile(load_imagination(imagination, modality=config.modality))
 
 
+def check_real_touch(run_dir: str | Path, tactile: str) -> None:
+    """ValueError (one line) unless ``tactile`` imagines its touch: real touch (a
+    diagnostic of ``load_policy`` and ``evaluate --real-touch``) replaces an imagination."""
+    if TACTILE_CONFIGS.get(tactile, (None, None))[1] != "imagined":
+        raise ValueError(f"{run_dir}: real touch replaces an imagination; this run is "
+                         f"{tactile!r}, not an *_imag run")
+
+
 def save_policy(policy: DiffusionPolicy, folder: Path, step: int, extra: dict) -> None:
     write_tensors(dict(policy.state_dict()), folder / "policy.safetensors")
     write_folder_config({"kind": KIND, "format_version": FORMAT_VERSION, "step": step,
@@ -104,10 +112,8 @@ def load_policy(run_dir: str | Path, weights: str | Path | None = None,
         spec = PolicySpec.from_dict(meta["spec"])
     except (KeyError, TypeError, ValueError) as exc:
         raise CheckpointError(f"{run_dir}/config.json: malformed ({exc})") from None
-    if real_touch and config.source != "imagined":
-        raise ValueError(f"{run_dir}: real touch replaces an imagination; this run is "
-                         f"{config.tactile!r}, not an *_imag run")
     if real_touch:
+        check_real_touch(run_dir, config.tactile)
         source = RealTactile(config.modality)
     else:
         imagination = run_imagination(run_dir, meta) if config.source == "imagined" else None
