@@ -19,10 +19,10 @@ from tacimag.models.checkpoint import CheckpointError
 CAM = 32
 
 
-def synthetic_store(path, n_episodes=4, length=6, seed=0):
+def synthetic_store(path, n_episodes=4, length=6, seed=0, task="synthetic"):
     """Tactile that is a function of the state: a force blob whose column follows ee_pos[0]."""
     rng = np.random.default_rng(seed)
-    store = EpisodeStore.create(path, {"task": "synthetic", "action_dim": 6, "camera": "wrist",
+    store = EpisodeStore.create(path, {"task": task, "action_dim": 6, "camera": "wrist",
                                        "sensor": {"calibration": "gelsight"}})
     from tacimag.sensors import shade_height_map
 
@@ -311,3 +311,16 @@ def test_a_model_reads_the_tracking_error_where_the_data_has_it(data, tmp_path):
     assert ImaginationSpec.from_dict(old_spec).tracking_error_scale is None
     with pytest.raises(ValueError, match="tracking_error"):
         tiny_config(tracking_error="yes").validate()
+
+
+def test_sampler_spacing_defaults_to_leading_for_saved_configs_and_is_checked():
+    saved = ImaginationConfig().to_dict()
+    del saved["sampler_spacing"]  # written before the option existed
+    assert ImaginationConfig.from_dict(saved).sampler_spacing == "leading"
+    from tacimag.imagination.model import make_schedulers
+
+    _, trailing = make_schedulers(ImaginationConfig(sampler_spacing="trailing"))
+    trailing.set_timesteps(1)
+    assert trailing.timesteps.tolist() == [99]  # one step from pure noise, at t = T - 1
+    with pytest.raises(ValueError, match="sampler_spacing must be one of"):
+        ImaginationConfig(sampler_spacing="linspace").validate()

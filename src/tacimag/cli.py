@@ -278,6 +278,20 @@ def cmd_train_imagination(args) -> int:
     return 0
 
 
+def cmd_distill_imagination(args) -> int:
+    from tacimag.imagination.distill import DistillationConfig, distill_imagination
+
+    overrides = {name: getattr(args, name) for name in
+                 ("steps", "seed", "batch_size", "student_steps", "teacher_steps")
+                 if getattr(args, name) is not None}
+    if args.checkpoint_every is not None:
+        overrides["checkpoint_every"] = overrides["val_every"] = args.checkpoint_every
+    config = DistillationConfig.preset(args.preset, **overrides)
+    out = distill_imagination(args.model, args.data, args.out, config, device=args.device)
+    print(f"distilled imagination model: {out}")
+    return 0
+
+
 def cmd_eval_imagination(args) -> int:
     from tacimag.evaluation.fidelity import DEFAULT_SAMPLES, evaluate_imagination, print_report
 
@@ -623,6 +637,25 @@ def build_parser() -> argparse.ArgumentParser:
                    help="steps between checkpoints, which a rerun resumes from")
     add_device_argument(p)
     p.set_defaults(func=cmd_train_imagination)
+
+    p = sub.add_parser("distill-imagination",
+                       help="distil a stage-1 model's DDIM sampler into a 1- or 2-step one")
+    p.add_argument("--model", required=True, help="the trained stage-1 model (the teacher)")
+    p.add_argument("--data", required=True, help="a store of the teacher's task (its own)")
+    p.add_argument("--out", required=True, help="the student's model folder; rerunning "
+                                                "resumes it")
+    p.add_argument("--preset", default="quick", choices=["quick", "paper"])
+    p.add_argument("--student-steps", type=int, help="the student's DDIM steps, 1 or 2 "
+                                                      "(default 1)")
+    p.add_argument("--teacher-steps", type=int,
+                   help="the teacher's DDIM steps for the target (default: the teacher's)")
+    p.add_argument("--steps", type=int)
+    p.add_argument("--seed", type=int)
+    p.add_argument("--batch-size", type=int)
+    p.add_argument("--checkpoint-every", type=int,
+                   help="steps between checkpoints, which a rerun resumes from")
+    add_device_argument(p)
+    p.set_defaults(func=cmd_distill_imagination)
 
     p = sub.add_parser("eval-imagination", help="imagination fidelity on held-out episodes")
     p.add_argument("--model", required=True)

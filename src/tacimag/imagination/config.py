@@ -20,6 +20,7 @@ from tacimag.models.validation import (
 
 MODALITIES = ("tacff", "tacrgb")
 DATASET_KEY = {"tacff": "tactile_ff", "tacrgb": "tactile_rgb"}
+SAMPLER_SPACINGS = ("leading", "trailing")
 
 
 @dataclass(frozen=True)
@@ -63,6 +64,12 @@ class ImaginationConfig:
             training mean (0.61 against 0.63 N MAE on contact frames), with it
             0.25 N (docs/results.md, section 15).
         num_train_timesteps / num_inference_steps: DDPM steps / DDIM steps.
+        sampler_spacing: where the DDIM steps fall (diffusers' ``timestep_spacing``):
+            ``leading`` (the default; steps 90, 80, ..., 0 for 10 of 100, so a
+            1-step draw runs the denoiser at t = 0 on pure noise) or ``trailing``
+            (99, 89, ..., 9: the first step at the last training timestep, where the
+            input is pure noise; Lin et al., WACV 2024). A distilled student
+            (``imagination.distill``) samples with ``trailing``.
         steps, batch_size, lr, weight_decay, warmup_steps, ema_power,
         mixed_precision (``no`` | ``bf16``), val_every, checkpoint_every,
         val_fraction (held-out episodes), seed.
@@ -84,6 +91,7 @@ class ImaginationConfig:
     tracking_error: bool = True
     num_train_timesteps: int = 100
     num_inference_steps: int = 10
+    sampler_spacing: str = "leading"
     state_embed_dim: int = 64
 
     steps: int = 5000
@@ -140,6 +148,9 @@ class ImaginationConfig:
             raise ValueError("only n_obs_steps=1 (the paper's setting) is implemented")
         if self.mixed_precision not in ("no", "bf16"):
             raise ValueError("mixed_precision must be 'no' or 'bf16'")
+        if self.sampler_spacing not in SAMPLER_SPACINGS:
+            raise ValueError(f"sampler_spacing must be one of {SAMPLER_SPACINGS}, got "
+                             f"{self.sampler_spacing!r}")
         check_float("crop", self.crop, above=0.0, at_most=1.0)
         check_ints("block_channels", self.block_channels)
         check_int("blocks_per_level", self.blocks_per_level, 1)
@@ -160,6 +171,7 @@ class ImaginationConfig:
         from tacimag.models.checkpoint import config_from_dict
 
         # saved before the options existed: those models diffused the scaled field,
-        # pooled the image by its mean and read no tracking error
-        data = {"force_field_target": "scaled", "pool": "mean", "tracking_error": False, **data}
+        # pooled the image by its mean, read no tracking error and sampled "leading"
+        data = {"force_field_target": "scaled", "pool": "mean", "tracking_error": False,
+                "sampler_spacing": "leading", **data}
         return config_from_dict(cls, data, ("block_channels", "tacrgb_size"))

@@ -183,7 +183,8 @@ def make_schedulers(config: ImaginationConfig) -> tuple[DDPMScheduler, DDIMSched
         num_train_timesteps=config.num_train_timesteps, beta_schedule="squaredcos_cap_v2",
         clip_sample=True, prediction_type=config.prediction_type,
     )
-    ddim = DDIMScheduler.from_config(ddpm.config, set_alpha_to_one=True, steps_offset=0)
+    ddim = DDIMScheduler.from_config(ddpm.config, set_alpha_to_one=True, steps_offset=0,
+                                     timestep_spacing=config.sampler_spacing)
     return ddpm, ddim
 
 
@@ -308,17 +309,28 @@ class TactileImagination(nn.Module):
         [(k, x_0 estimate at step k)], starting with the initial noise at
         k = num_train_timesteps.
         """
+        noise = torch.randn((len(cond), *self.target_chw), generator=generator).to(cond.device)
+        return self.denoise(cond, noise, num_steps, return_sequence)
+
+    def denoise(self, cond: torch.Tensor, noise: torch.Tensor, num_steps: int | None = None,
+                return_sequence: bool = False):
+        """DDIM (eta = 0, deterministic) from the given initial noise (B, C, h, w).
+
+        :meth:`sample` with the noise drawn by the caller, and with gradients where
+        the caller enables them: distillation (``imagination.distill``) trains a
+        student through its one or two steps from the noise its teacher starts from.
+        """
         steps = self.config.num_inference_steps if num_steps is None else num_steps
         check_num_steps(steps, self.config.num_train_timesteps)
         self.sampler.set_timesteps(steps)
-        x = torch.randn((len(cond), *self.target_chw), generator=generator).to(cond.device)
-        sequence = [(self.config.num_train_timesteps, x.clone())]
+        x = noise
+        sequence = [(self.config.num_train_timesteps, x.detach().clone())]
         for t in self.sampler.timesteps:
             out = self.denoiser(x, t, cond)
             result = self.sampler.step(out, t, x)
             x = result.prev_sample
             if return_sequence:
-                sequence.append((int(t), result.pred_original_sample.clamp(-1, 1)))
+                sequence.append((int(t), result.pred_original_sample.detach().clamp(-1, 1)))
         return (x, sequence) if return_sequence else x
 
     @torch.no_grad()
