@@ -425,6 +425,28 @@ def test_a_policy_reads_every_camera_it_was_given(world, tmp_path):
         tiny_policy("vision", cameras=("rgb_wrist", "rgb_wrist")).validate()
 
 
+def test_an_imagination_from_a_camera_the_policy_does_not_read_gets_that_camera(
+        world, tmp_path):
+    # a wrist policy beside an imagination from the front camera: its rollouts, the
+    # runner's history and the server's contract carry the front camera too
+    from tacimag.policy.server import observation_spec
+
+    front = train_imagination(world["data"], str(tmp_path / "imag-front"),
+                              ImaginationConfig.quick("tacff", camera="rgb_front",
+                                                      **TINY_IMAGINATION), progress=False)
+    run = train_policy(world["data"], str(tmp_path / "wrist"),
+                       tiny_policy("ff_imag", cameras=("rgb_wrist",)), str(front),
+                       progress=False)
+    runner = PolicyRunner.load(run)
+    assert runner.policy.spec.camera_keys == ("rgb_wrist",)
+    assert "rgb_front" in runner.keys
+    assert observation_spec(runner.policy)["rgb_front"].dtype == "uint8"
+    env = make("pih")
+    result = rollout(runner, env, init_seed=1)
+    env.close()
+    assert len(result["imagination_pairs"]) >= 1
+
+
 def test_a_run_saved_with_one_camera_under_the_old_names_loads(runs, tmp_path):
     """Runs saved before policies read several cameras name one ``camera_key`` and
     their weights ``vision_encoder.*``: they load and act as they did."""

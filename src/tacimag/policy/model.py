@@ -188,11 +188,12 @@ class DiffusionPolicy(nn.Module):
     def observation_keys(self) -> tuple[str, ...]:
         """Keys the policy reads from an observation (the source's tactile key included;
         with relative position actions the commanded position, which the runner turns
-        predicted positions into moves from)."""
+        predicted positions into moves from; then what the tactile source needs beside
+        them: an imagination's camera and proprioception)."""
         keys = (*self.spec.camera_keys, *self.spec.state_keys, *self.tactile.reads)
         if self.config.position_actions == "relative" and TARGET_KEY not in keys:
             keys += (TARGET_KEY,)
-        return keys
+        return keys + tuple(k for k in self.tactile.needs if k not in keys)
 
     # ------------------------------------------------------------ encoding
     def encode(self, obs: dict, train: bool, generator: torch.Generator | None = None,

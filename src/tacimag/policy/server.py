@@ -95,17 +95,18 @@ def observation_spec(policy: DiffusionPolicy) -> dict[str, ArraySpec]:
                                  "newtons [normal, shear_x, shear_y], sensor frame")
         else:
             out[key] = ArraySpec(tuple(spec.tactile_shape), "uint8", "TacRGB, 0-255")
+    model = getattr(policy.tactile, "model", None)
     for key in policy.observation_keys:
-        if key not in out and key in STATE_CONTRACT:  # the commanded position a relative
-            shape, unit = STATE_CONTRACT[key]          # policy's runner reads
+        if key in out:
+            continue
+        if key in STATE_CONTRACT:  # the commanded position a relative policy's runner
+            shape, unit = STATE_CONTRACT[key]  # reads, or the imagination's proprioception
             out[key] = ArraySpec(shape, "float32", unit)
+        elif model is not None and key == model.spec.camera_key:  # the imagination's camera
+            out[key] = ArraySpec((*model.spec.camera_shape, 3), "uint8", "RGB, 0-255")
     if tuple(out) != tuple(policy.observation_keys):
         raise ValueError(f"contract keys {list(out)} differ from the policy's "
                          f"{list(policy.observation_keys)}")
-    model = getattr(policy.tactile, "model", None)
-    if model is not None and not set(model.required_keys) <= set(out):
-        raise ValueError(f"the imagination model reads {list(model.required_keys)}, the "
-                         f"policy only {list(out)}")
     return out
 
 

@@ -1,7 +1,9 @@
 """Tactile sources: where the policy's tactile input comes from.
 
 The policy is handed one source and never asks which it is. Each source says
-which observation keys it may read (:attr:`TactileSource.reads`); the policy
+which tactile keys it may read (:attr:`TactileSource.reads`) and which other
+keys it needs beside the policy's own (:attr:`TactileSource.needs`: an
+imagination conditioned on a camera the policy does not read); the policy
 drops every other ``tactile_*`` key *before* the source or any encoder sees the
 observation, so an imagined-tactile policy cannot read a real sensor even by
 mistake.
@@ -34,6 +36,7 @@ class TactileSource:
 
     modality: str | None = None
     reads: tuple[str, ...] = ()
+    needs: tuple[str, ...] = ()
 
     def __call__(self, obs: dict, generator: torch.Generator | None = None):
         return None
@@ -65,6 +68,9 @@ class ImaginedTactile(TactileSource):
         self.model = model.eval().requires_grad_(False)
         self.modality = model.spec.modality
         self.num_steps = num_steps
+        # its camera and proprioception, which need not be the policy's (e.g. a wrist
+        # policy beside an imagination from the front camera)
+        self.needs = tuple(model.required_keys)
 
     def __deepcopy__(self, memo):
         # frozen and read-only: copies of a policy (its EMA model) share one G_phi
