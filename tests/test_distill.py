@@ -113,6 +113,7 @@ def test_bad_distillation_input_is_refused(teacher, student, data, tmp_path, cap
             "student_steps must be <= 2", tmp_path)
     refused(capsys, [*base, "--model", teacher, "--teacher-steps", "1"],
             "teacher_steps must be >= 2", tmp_path)
+    refused(capsys, [*base, "--model", teacher, "--steps", "0"], "steps must be >= 1", tmp_path)
     other = tmp_path / "other.zarr"
     synthetic_store(str(other), n_episodes=2, task="pih")
     refused(capsys, [*base, "--model", teacher, "--data", str(other)],

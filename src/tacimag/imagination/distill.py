@@ -48,7 +48,7 @@ from tacimag.imagination.pretrained import (
 )
 from tacimag.models.checkpoint import load_module_state
 from tacimag.models.training import TrainSettings, check_run_folder, resolve_device, run_training
-from tacimag.models.validation import check_float, check_int
+from tacimag.models.validation import check_int, check_training_fields
 
 
 @dataclass(frozen=True)
@@ -99,18 +99,10 @@ class DistillationConfig:
         check_int("student_steps", self.student_steps, 1, 2)
         if self.teacher_steps is not None:
             check_int("teacher_steps", self.teacher_steps, 2)
-        check_int("steps", self.steps, 1)
-        check_int("batch_size", self.batch_size, 1)
-        check_float("lr", self.lr, above=0.0)
-        check_float("weight_decay", self.weight_decay, at_least=0.0)
-        check_int("warmup_steps", self.warmup_steps, 0)
-        check_float("ema_power", self.ema_power, above=0.0)
         if self.mixed_precision not in ("no", "bf16"):
             raise ValueError("mixed_precision must be 'no' or 'bf16'")
-        check_int("val_every", self.val_every, 1)
-        check_int("checkpoint_every", self.checkpoint_every, 1)
+        check_training_fields(self)  # the held-out split is the teacher's
         check_int("val_frames", self.val_frames, 1)
-        check_int("seed", self.seed, 0)
 
     def to_dict(self) -> dict:
         return asdict(self)

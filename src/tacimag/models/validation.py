@@ -56,7 +56,8 @@ def check_diffusion_fields(config) -> None:
 
 
 def check_training_fields(config) -> None:
-    """The optimisation fields both stages share (``keep_checkpoints`` where present)."""
+    """The optimisation fields both stages and distillation share (``keep_checkpoints``
+    and ``val_fraction`` where present)."""
     check_int("steps", config.steps, 1)
     check_int("batch_size", config.batch_size, 1)
     check_float("lr", config.lr, above=0.0)
@@ -67,6 +68,7 @@ def check_training_fields(config) -> None:
     check_int("val_every", config.val_every, 1)
     if hasattr(config, "keep_checkpoints"):
         check_int("keep_checkpoints", config.keep_checkpoints, 1)
-    check_float("val_fraction", config.val_fraction, at_least=0.0, below=1.0)
+    if hasattr(config, "val_fraction"):
+        check_float("val_fraction", config.val_fraction, at_least=0.0, below=1.0)
     # numpy's seeded generators take non-negative seeds only
     check_int("seed", config.seed, 0)
