@@ -9,7 +9,12 @@ variants are interleaved round by round so that a change in load hits them
 alike. Prints one JSON line per variant: the median and the median of the
 per-round ratios to the first ``ff_imag`` variant.
 
-    python scripts/policy_query_steps.py --steps 10,2,1 --repeats 30 [--threads 2]
+``--eager`` adds every variant once more with the denoisers run eagerly
+(``tacimag.models.frozen`` off), to measure what the frozen graphs give; each
+round then queries each variant ``--block`` times in a row (a deployed policy
+is queried again and again) and keeps the median of the block.
+
+    python scripts/policy_query_steps.py --steps 10,2,1 --repeats 30 [--threads 2] [--eager]
 """
 
 from __future__ import annotations
@@ -21,6 +26,7 @@ import time
 import numpy as np
 import torch
 
+from tacimag.models import frozen
 from tacimag.policy.bench import _obs, _policy
 
 
@@ -29,17 +35,22 @@ def main() -> None:
     parser.add_argument("--steps", default="10,2", help="imagination DDIM steps to compare")
     parser.add_argument("--repeats", type=int, default=30)
     parser.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    parser.add_argument("--eager", action="store_true",
+                        help="also time every variant with the denoisers run eagerly")
+    parser.add_argument("--block", type=int, default=1, help="queries per variant per round")
     args = parser.parse_args()
     steps = [int(s) for s in args.steps.split(",") if s.strip()]
     torch.set_num_threads(args.threads)
     vision, imagined = _policy("vision", "quick").eval(), _policy("ff_imag", "quick").eval()
     one = {k: v[:1] for k, v in _obs(imagined, 1, "quick").items() if k != "action"}
-    variants = [("vision", None)] + [("ff_imag", n) for n in steps]
-
-    def query(name: str, n: int | None) -> float:
+    variants = [("vision", None, True)] + [("ff_imag", n, True) for n in steps]
+    if args.eager:
+        variants += [(name, n, False) for name, n, _ in variants]
+    def query(name: str, n: int | None, use_frozen: bool) -> float:
         policy = vision if name == "vision" else imagined
         if name == "ff_imag":
             policy.tactile.num_steps = n
+        frozen.FrozenDenoiser.enabled = use_frozen
         start = time.perf_counter()
         policy.predict_actions(one)
         return time.perf_counter() - start
@@ -50,11 +61,13 @@ def main() -> None:
     times = {v: [] for v in variants}
     for _ in range(args.repeats):
         for variant in variants:
-            times[variant].append(query(*variant))
+            query(*variant)  # the first query after a switch pays for the switch
+            times[variant].append(np.median([query(*variant) for _ in range(args.block)]))
     reference = np.asarray(times[variants[1]])
-    for (name, n), t in times.items():
+    for (name, n, use_frozen), t in times.items():
         t = np.asarray(t)
-        print(json.dumps({"config": name, "imagination_steps": n, "threads": args.threads,
+        print(json.dumps({"config": name, "imagination_steps": n, "frozen": use_frozen,
+                          "threads": args.threads,
                           "query_ms_median": round(1e3 * float(np.median(t)), 2),
                           f"ratio_to_ff_imag_{steps[0]}": round(float(np.median(t / reference)),
                                                                  3)}))

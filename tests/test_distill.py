@@ -79,9 +79,9 @@ def test_the_student_is_an_ordinary_model_that_samples_in_one_step(teacher, stud
     assert meta["distilled_from"]["sha256"] == folder_digest(teacher)
     assert meta["distilled_from"]["teacher_steps"] == TEACHER_STEPS
     model = load_pretrained(student)
-    calls = []
-    original = model.denoiser.forward
-    model.denoiser.forward = lambda *a, **k: calls.append(1) or original(*a, **k)
+    calls = []  # one per denoising step
+    original = model.sampler.step
+    model.sampler.step = lambda *a, **k: calls.append(1) or original(*a, **k)
     out = model.imagine(obs_batch(EpisodeStore.open(data)))
     assert out.shape == (3, 10, 14, 3) and len(calls) == 1
     # a policy's imagined-touch source runs the student's one step

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from tacimag.models.encoders import SpatialSoftmax, make_image_encoder
+from tacimag.models.encoders import SpatialSoftmax, crop_camera, make_image_encoder
 from tacimag.policy.model import ForceFieldEncoder, widened_range
 
 
@@ -39,6 +39,41 @@ def test_keypoints_follow_a_shifted_square():
     with torch.no_grad():
         a, b = keypoints(features(image)), keypoints(features(shifted))
     assert (b - a).abs().max() > 0.1  # the keypoints follow the square
+
+
+def _frames_with_coordinates(b: int, h: int, w: int) -> torch.Tensor:
+    """(B, H, W, 3) uint8 whose channels hold (row, column, frame index)."""
+    rows = torch.arange(h)[None, :, None].expand(b, h, w)
+    cols = torch.arange(w)[None, None, :].expand(b, h, w)
+    index = torch.arange(b)[:, None, None].expand(b, h, w)
+    return torch.stack([rows, cols, index], dim=-1).to(torch.uint8)
+
+
+def test_crop_camera_gives_each_frame_its_own_window():
+    frames = _frames_with_coordinates(16, 20, 24)
+    out = crop_camera(frames, (16, 18), train=True, generator=torch.Generator().manual_seed(0))
+    assert out.shape == (16, 3, 16, 18) and out.is_contiguous()
+    pixels = torch.round((out + 1.0) * 127.5).to(torch.int64)  # back to the uint8 values
+    tops, lefts = pixels[:, 0, 0, 0], pixels[:, 1, 0, 0]
+    assert pixels[:, 2].eq(torch.arange(16)[:, None, None]).all()  # each frame from itself
+    for i in range(16):  # a window of consecutive rows and columns, inside the frame
+        assert pixels[i, 0, :, 0].tolist() == list(range(tops[i], tops[i] + 16))
+        assert pixels[i, 1, 0, :].tolist() == list(range(lefts[i], lefts[i] + 18))
+    assert 0 <= tops.min() and tops.max() <= 4 and 0 <= lefts.min() and lefts.max() <= 6
+    assert len(set(zip(tops.tolist(), lefts.tolist()))) > 4  # offsets differ across the batch
+    again = crop_camera(frames, (16, 18), train=True, generator=torch.Generator().manual_seed(0))
+    assert torch.equal(out, again)  # the generator decides the windows
+
+
+def test_crop_camera_centres_in_evaluation_and_scales_to_unit_range():
+    frames = _frames_with_coordinates(2, 20, 24)
+    out = crop_camera(frames, (16, 18), train=False)
+    pixels = torch.round((out + 1.0) * 127.5).to(torch.int64)
+    assert pixels[:, 0, 0, 0].tolist() == [2, 2] and pixels[:, 1, 0, 0].tolist() == [3, 3]
+    full = crop_camera(torch.full((1, 4, 4, 3), 255, dtype=torch.uint8), (4, 4), train=True)
+    assert full.shape == (1, 3, 4, 4) and torch.all(full == 1.0)
+    with pytest.raises(ValueError, match="larger than images"):
+        crop_camera(frames, (21, 18), train=True)
 
 
 def test_unknown_pool_is_refused():

@@ -37,7 +37,8 @@ from torch import nn
 from tacimag.data.frames import state_vector
 from tacimag.imagination.config import DATASET_KEY, ImaginationConfig
 from tacimag.imagination.metrics import DEFAULT_CONTACT_NORMAL_N, contact_probability
-from tacimag.models.encoders import crop_images, make_image_encoder, uint8_to_unit
+from tacimag.models.encoders import crop_camera, make_image_encoder
+from tacimag.models.frozen import FrozenDenoiser
 from tacimag.models.unet2d import ConditionalUNet2D
 from tacimag.models.validation import check_int
 
@@ -216,6 +217,7 @@ class TactileImagination(nn.Module):
                 3, ih, iw, cond_dim, config.block_channels, unshuffle=config.tacrgb_unshuffle,
                 blocks_per_level=config.blocks_per_level,
             )
+        self.frozen_denoiser = FrozenDenoiser(self.denoiser)  # what sampling calls (models.frozen)
         self.register_buffer("state_min", torch.tensor(spec.state_min, dtype=torch.float32))
         self.register_buffer("state_max", torch.tensor(spec.state_max, dtype=torch.float32))
         self.register_buffer("tactile_scale", torch.tensor(spec.tactile_scale, dtype=torch.float32))
@@ -276,8 +278,8 @@ class TactileImagination(nn.Module):
     def condition(self, obs: dict[str, torch.Tensor], train: bool = False,
                   generator: torch.Generator | None = None) -> torch.Tensor:
         """obs: camera (B, H, W, 3) uint8 and the state keys -> cond (B, D)."""
-        images = uint8_to_unit(obs[self.spec.camera_key].to(self.state_min.device))
-        images = crop_images(images, self.crop, train=train, generator=generator)
+        images = crop_camera(obs[self.spec.camera_key].to(self.state_min.device), self.crop,
+                             train=train, generator=generator)
         parts = [obs[k].reshape(len(images), -1).float() for k in self.spec.state_keys]
         if self.spec.tracking_error_scale is not None:
             parts.append(tracking_error(obs).float())
@@ -326,7 +328,7 @@ class TactileImagination(nn.Module):
         x = noise
         sequence = [(self.config.num_train_timesteps, x.detach().clone())]
         for t in self.sampler.timesteps:
-            out = self.denoiser(x, t, cond)
+            out = self.frozen_denoiser(x, t, cond)
             result = self.sampler.step(out, t, x)
             x = result.prev_sample
             if return_sequence:

@@ -145,30 +145,31 @@ def make_image_encoder(name: str, pool: str = "mean") -> nn.Module:
     raise ValueError(f"unknown image encoder {name!r}; choose 'resnet18' or 'small'")
 
 
-def crop_images(images: torch.Tensor, size: tuple[int, int], train: bool,
+def crop_camera(images: torch.Tensor, size: tuple[int, int], train: bool,
                 generator: torch.Generator | None = None) -> torch.Tensor:
-    """Random crop (training) or centre crop (evaluation) to ``size`` = (h, w).
+    """Camera frames ``(B, H, W, 3)`` uint8 -> ``(B, 3, h, w)`` float in [-1, 1],
+    random-cropped (training) or centre-cropped (evaluation) to ``size`` = (h, w).
 
-    ``images``: (B, C, H, W). Each image of the batch gets its own random offset.
+    Each frame of the batch gets its own random offset (``generator`` draws the
+    B tops, then the B lefts). The crop is taken from the uint8 frames before
+    they become floats: a quarter of the bytes, and plain slices rather than a
+    gather (at batch 128 and 64 px, 2.6 ms against 17 ms on 2 cores).
     """
-    _, _, height, width = images.shape
+    _, height, width, _ = images.shape
     h, w = size
-    if (h, w) == (height, width):
-        return images
     if h > height or w > width:
         raise ValueError(f"crop {size} larger than images {(height, width)}")
+    if (h, w) == (height, width):
+        return uint8_to_unit(images)
     if not train:
         top, left = (height - h) // 2, (width - w) // 2
-        return images[:, :, top : top + h, left : left + w]
+        return uint8_to_unit(images[:, top : top + h, left : left + w])
     b = images.shape[0]
-    tops = torch.randint(0, height - h + 1, (b,), generator=generator)
-    lefts = torch.randint(0, width - w + 1, (b,), generator=generator)
-    rows = tops[:, None] + torch.arange(h)[None]  # (B, h)
-    cols = lefts[:, None] + torch.arange(w)[None]  # (B, w)
-    batch = torch.arange(b)[:, None, None]
-    # gather (B, h, w) pixel positions from the channel-last view
-    out = images.permute(0, 2, 3, 1)[batch, rows[:, :, None], cols[:, None, :]]
-    return out.permute(0, 3, 1, 2).contiguous()
+    tops = torch.randint(0, height - h + 1, (b,), generator=generator).tolist()
+    lefts = torch.randint(0, width - w + 1, (b,), generator=generator).tolist()
+    crops = [frame[top : top + h, left : left + w]
+             for frame, top, left in zip(images, tops, lefts)]
+    return uint8_to_unit(torch.stack(crops)).contiguous()
 
 
 def uint8_to_unit(images: torch.Tensor) -> torch.Tensor:

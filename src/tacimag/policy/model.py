@@ -30,7 +30,8 @@ from diffusers import DDIMScheduler, DDPMScheduler
 from torch import nn
 
 from tacimag.data.frames import TARGET_KEY
-from tacimag.models.encoders import crop_images, make_image_encoder, uint8_to_unit
+from tacimag.models.encoders import crop_camera, make_image_encoder, uint8_to_unit
+from tacimag.models.frozen import FrozenDenoiser
 from tacimag.models.unet1d import ConditionalUNet1D
 from tacimag.policy.actions import MIN_RELATIVE_RANGE, MIN_RELATIVE_TURN, relative_poses
 from tacimag.policy.config import PolicyConfig
@@ -167,6 +168,7 @@ class DiffusionPolicy(nn.Module):
             feature_dim += self.tactile_encoder.out_dim
         self.unet = ConditionalUNet1D(spec.action_dim, feature_dim * config.n_obs_steps,
                                       down_dims=config.down_dims)
+        self.frozen_unet = FrozenDenoiser(self.unet)  # what queries call (models.frozen)
 
         def buffer(name, values):
             self.register_buffer(name, torch.tensor(values, dtype=torch.float32))
@@ -210,7 +212,7 @@ class DiffusionPolicy(nn.Module):
             camera = obs[key].reshape(b * t, *obs[key].shape[2:])
             if self.config.image_size and tuple(camera.shape[1:3]) != tuple(self.config.image_size):
                 camera = resize_camera(camera, self.config.image_size)
-            images = crop_images(uint8_to_unit(camera), crop, train=train, generator=generator)
+            images = crop_camera(camera, crop, train=train, generator=generator)
             features.append(encoder(images))
         given = self.tactile(obs, generator)
         if given is not None:
@@ -268,7 +270,7 @@ class DiffusionPolicy(nn.Module):
         x = torch.randn((len(cond), self.config.horizon, self.spec.action_dim),
                         generator=generator).to(cond.device)
         for k in self.sampler.timesteps:
-            x = self.sampler.step(self.unet(x, k, cond), k, x).prev_sample
+            x = self.sampler.step(self.frozen_unet(x, k, cond), k, x).prev_sample
         span = self.action_max - self.action_min
         actions = self._relative((x + 1.0) / 2.0 * span + self.action_min, obs, sign=1.0).cpu()
         if tactile is not None:

@@ -1,0 +1,90 @@
+"""Denoisers traced and frozen for inference on the CPU.
+
+A policy query runs its temporal U-Net ten times at batch 1, where eager
+PyTorch spends much of each call in Python's per-module dispatch and in
+per-call kernel set-up. A traced U-Net drops the first (0.69x the eager call in
+one measurement), and ``torch.jit.freeze`` turns its weights into constants of
+the graph, which the JIT folds and prepares once (0.54x). On the 2-core CPU
+machine a quick-preset U-Net call takes 0.54-0.68x its eager time, and a whole
+query 0.80-0.87x (vision and ``ff_imag``, 1 and 2 threads), with bit-identical
+outputs (BENCHMARKS.md, "Frozen denoisers"). ``torch.compile`` gave the U-Net
+call 0.72-0.80x after 30-60 s of compilation per process, which every rollout
+worker would pay.
+
+``torch.jit`` is deprecated in torch 2.x in favour of ``torch.compile`` and
+``torch.export`` but still ships (the project pins torch 2.13;
+``constraints.txt``); its deprecation warnings are silenced here, nowhere else.
+
+:class:`FrozenDenoiser` wraps a module and is called like it. It uses the
+frozen graph only where that is safe and measured:
+
+* gradients off (``torch.no_grad``), not in ``torch.inference_mode`` (a trace
+  cannot record inference tensors), and the module in eval mode;
+* every input a tensor on the CPU;
+* the graph is traced for the inputs' shapes and dtypes and for the weights
+  as they are: a parameter or buffer that was replaced (``.to``) or changed in
+  place (an optimiser step, ``load_state_dict``, an EMA update) bumps the key,
+  and the next call traces again. A few graphs are kept, one per input shape.
+
+Anything else runs the module itself, so training and distillation (which
+need gradients) are untouched.
+"""
+
+from __future__ import annotations
+
+import copy
+import warnings
+
+import torch
+from torch import nn
+
+MAX_GRAPHS = 4  # input shapes kept per weights version (a query's batch, a last partial batch)
+
+
+def _weights_key(module: nn.Module) -> tuple:
+    """Changes whenever any parameter or buffer is replaced or modified in place."""
+    return tuple((t.data_ptr(), t._version) for t in (*module.parameters(), *module.buffers()))
+
+
+class FrozenDenoiser:
+    """``module(*inputs)``, through a frozen trace where gradients are off.
+
+    ``inputs``: the module's positional tensor arguments, e.g. for a denoiser
+    ``(noisy sample, timestep, conditioning)``; outputs are the module's.
+    """
+
+    enabled = True  # False: every call runs the module (to measure or to debug)
+
+    def __init__(self, module: nn.Module):
+        self.module = module
+        self._weights: tuple | None = None
+        self._graphs: dict[tuple, torch.jit.ScriptModule] = {}
+
+    def __deepcopy__(self, memo):  # a copy of the module; its graphs are traced again
+        return FrozenDenoiser(copy.deepcopy(self.module, memo))
+
+    def __getstate__(self):  # pickling (spawned workers) drops the graphs as well
+        return {"module": self.module, "_weights": None, "_graphs": {}}
+
+    def _usable(self, inputs: tuple) -> bool:
+        return (self.enabled and not self.module.training
+                and not torch.is_grad_enabled() and not torch.is_inference_mode_enabled()
+                and all(torch.is_tensor(x) and x.device.type == "cpu" for x in inputs))
+
+    def __call__(self, *inputs: torch.Tensor) -> torch.Tensor:
+        if not self._usable(inputs):
+            return self.module(*inputs)
+        weights = _weights_key(self.module)
+        if weights != self._weights:
+            self._weights, self._graphs = weights, {}
+        shapes = tuple((tuple(x.shape), x.dtype) for x in inputs)
+        graph = self._graphs.get(shapes)
+        if graph is None:
+            if len(self._graphs) >= MAX_GRAPHS:
+                self._graphs.pop(next(iter(self._graphs)))
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", DeprecationWarning)
+                warnings.simplefilter("ignore", torch.jit.TracerWarning)
+                graph = torch.jit.freeze(torch.jit.trace(self.module, inputs, check_trace=False))
+            self._graphs[shapes] = graph
+        return graph(*inputs)

@@ -1,0 +1,82 @@
+"""Frozen denoisers: the same outputs as the module, traced again when the weights change."""
+
+import copy
+import pickle
+
+import torch
+
+from tacimag.models.frozen import FrozenDenoiser
+from tacimag.models.unet1d import ConditionalUNet1D
+from tacimag.models.unet2d import ConditionalUNet2D
+
+
+def _unet1d() -> tuple[ConditionalUNet1D, tuple]:
+    torch.manual_seed(0)
+    net = ConditionalUNet1D(6, 24, down_dims=(16, 32)).eval()
+    inputs = (torch.randn(2, 8, 6), torch.tensor(40), torch.randn(2, 24))
+    return net, inputs
+
+
+def test_frozen_outputs_equal_the_modules_bit_for_bit():
+    net, (x, _, cond) = _unet1d()
+    frozen = FrozenDenoiser(net)
+    with torch.no_grad():
+        for step in (90, 40, 0):  # one graph serves every timestep
+            t = torch.tensor(step)
+            assert torch.equal(frozen(x, t, cond), net(x, t, cond))
+        assert len(frozen._graphs) == 1
+        x1, c1 = x[:1], cond[:1]  # another batch size: a second graph
+        assert torch.equal(frozen(x1, torch.tensor(5), c1), net(x1, torch.tensor(5), c1))
+        assert len(frozen._graphs) == 2
+    torch.manual_seed(1)
+    net2d = ConditionalUNet2D(3, 10, 14, 16, (16, 32)).eval()
+    frozen2d = FrozenDenoiser(net2d)
+    image, cond2d = torch.randn(3, 3, 10, 14), torch.randn(3, 16)
+    with torch.no_grad():
+        assert torch.equal(frozen2d(image, torch.tensor(7), cond2d),
+                           net2d(image, torch.tensor(7), cond2d))
+
+
+def test_changed_weights_are_traced_again():
+    net, inputs = _unet1d()
+    frozen = FrozenDenoiser(net)
+    with torch.no_grad():
+        before = frozen(*inputs)
+        for p in net.parameters():  # an in-place update, as an optimiser step makes
+            p.mul_(1.5)
+        after = frozen(*inputs)
+        assert not torch.equal(before, after)
+        assert torch.equal(after, net(*inputs))
+        net.load_state_dict({k: torch.zeros_like(v) for k, v in net.state_dict().items()})
+        assert torch.equal(frozen(*inputs), net(*inputs))
+
+
+def test_gradients_training_mode_and_inference_mode_run_the_module_itself():
+    net, inputs = _unet1d()
+    frozen = FrozenDenoiser(net)
+    out = frozen(*inputs)  # gradients on: the module, with its graph for backward
+    assert out.requires_grad and not frozen._graphs
+    net.train()
+    with torch.no_grad():
+        frozen(*inputs)
+    assert not frozen._graphs
+    net.eval()
+    with torch.inference_mode():
+        frozen(*inputs)
+    assert not frozen._graphs
+
+
+def test_copies_and_pickles_leave_the_graphs_behind():
+    net, inputs = _unet1d()
+    frozen = FrozenDenoiser(net)
+    with torch.no_grad():
+        frozen(*inputs)
+    holder = torch.nn.Module()
+    holder.net, holder.frozen = net, frozen
+    twin = copy.deepcopy(holder)
+    assert twin.frozen.module is twin.net and not twin.frozen._graphs
+    unpickled = pickle.loads(pickle.dumps(frozen))
+    assert not unpickled._graphs
+    with torch.no_grad():
+        assert torch.equal(twin.frozen(*inputs), net(*inputs))
+        assert torch.equal(unpickled(*inputs), net(*inputs))
