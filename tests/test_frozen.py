@@ -3,6 +3,7 @@
 import copy
 import pickle
 
+import pytest
 import torch
 
 from tacimag.models.frozen import FrozenDenoiser
@@ -33,8 +34,32 @@ def test_frozen_outputs_equal_the_modules_bit_for_bit():
     frozen2d = FrozenDenoiser(net2d)
     image, cond2d = torch.randn(3, 3, 10, 14), torch.randn(3, 16)
     with torch.no_grad():
-        assert torch.equal(frozen2d(image, torch.tensor(7), cond2d),
-                           net2d(image, torch.tensor(7), cond2d))
+        for step in (7, 99, 0):  # the step stays an input of the 2-D U-Net's graph too
+            assert torch.equal(frozen2d(image, torch.tensor(step), cond2d),
+                               net2d(image, torch.tensor(step), cond2d))
+    assert not frozen2d.untraceable and len(frozen2d._graphs) == 1
+
+
+class _StepAsPythonNumber(torch.nn.Module):
+    """Turns the step into a Python int, which a trace would keep fixed."""
+
+    def __init__(self):
+        super().__init__()
+        self.scale = torch.nn.Parameter(torch.ones(3))
+
+    def forward(self, x, t):
+        return x * self.scale + int(t)
+
+
+def test_a_graph_that_keeps_a_value_fixed_is_not_used():
+    module = _StepAsPythonNumber().eval()
+    frozen = FrozenDenoiser(module)
+    x = torch.zeros(2, 3)
+    with torch.no_grad(), pytest.warns(RuntimeWarning, match="does not reproduce"):
+        assert torch.equal(frozen(x, torch.tensor(5)), x + 5)
+    with torch.no_grad():
+        assert torch.equal(frozen(x, torch.tensor(9)), x + 9)
+    assert frozen.untraceable and not frozen._graphs
 
 
 def test_changed_weights_are_traced_again():

@@ -8,7 +8,7 @@ the graph, which the JIT folds and prepares once (0.54x). On the 2-core CPU
 machine a quick-preset U-Net call takes 0.54-0.68x its eager time, and a whole
 query 0.80-0.87x (vision and ``ff_imag``, 1 and 2 threads), with bit-identical
 outputs (BENCHMARKS.md, "Frozen denoisers"). ``torch.compile`` gave the U-Net
-call 0.72-0.80x after 30-60 s of compilation per process, which every rollout
+call 0.70-0.80x after 30-60 s of compilation per process, which every rollout
 worker would pay.
 
 ``torch.jit`` is deprecated in torch 2.x in favour of ``torch.compile`` and
@@ -21,6 +21,12 @@ frozen graph only where that is safe and measured:
 * gradients off (``torch.no_grad``), not in ``torch.inference_mode`` (a trace
   cannot record inference tensors), and the module in eval mode;
 * every input a tensor on the CPU;
+* a new graph must reproduce the module on a second set of inputs (each
+  float input halved and shifted, each integer input plus one): a trace
+  bakes in any value the forward turns into a Python number (``int(t)``), and
+  such a graph would answer every later timestep with the first one's. One
+  that fails is not used: the module runs eagerly from then on, with one
+  warning;
 * the graph is traced for the inputs' shapes and dtypes and for the weights
   as they are: a parameter or buffer that was replaced (``.to``) or changed in
   place (an optimiser step, ``load_state_dict``, an EMA update) bumps the key,
@@ -59,15 +65,17 @@ class FrozenDenoiser:
         self.module = module
         self._weights: tuple | None = None
         self._graphs: dict[tuple, torch.jit.ScriptModule] = {}
+        self.untraceable = False  # a graph failed its check: always run the module
 
     def __deepcopy__(self, memo):  # a copy of the module; its graphs are traced again
         return FrozenDenoiser(copy.deepcopy(self.module, memo))
 
     def __getstate__(self):  # pickling (spawned workers) drops the graphs as well
-        return {"module": self.module, "_weights": None, "_graphs": {}}
+        return {"module": self.module, "_weights": None, "_graphs": {},
+                "untraceable": self.untraceable}
 
     def _usable(self, inputs: tuple) -> bool:
-        return (self.enabled and not self.module.training
+        return (self.enabled and not self.untraceable and not self.module.training
                 and not torch.is_grad_enabled() and not torch.is_inference_mode_enabled()
                 and all(torch.is_tensor(x) and x.device.type == "cpu" for x in inputs))
 
@@ -86,5 +94,12 @@ class FrozenDenoiser:
                 warnings.simplefilter("ignore", DeprecationWarning)
                 warnings.simplefilter("ignore", torch.jit.TracerWarning)
                 graph = torch.jit.freeze(torch.jit.trace(self.module, inputs, check_trace=False))
+            other = tuple(x * 0.5 + 0.25 if x.is_floating_point() else x + 1 for x in inputs)
+            if not torch.equal(graph(*other), self.module(*other)):
+                self.untraceable = True
+                warnings.warn(f"{type(self.module).__name__}: a frozen graph does not reproduce "
+                              "the module on other inputs (the trace kept a value fixed); "
+                              "running it eagerly", RuntimeWarning, stacklevel=2)
+                return self.module(*inputs)
             self._graphs[shapes] = graph
         return graph(*inputs)

@@ -135,8 +135,10 @@ class ConditionalUNet2D(nn.Module):
         x = F.pixel_unshuffle(sample, self.unshuffle) if self.unshuffle > 1 else sample
         if self.pad_h or self.pad_w:
             x = F.pad(x, (0, self.pad_w, 0, self.pad_h))
-        if not torch.is_tensor(timestep) or timestep.ndim == 0:
-            timestep = torch.full((x.shape[0],), int(timestep), device=x.device)
+        if not torch.is_tensor(timestep):
+            timestep = torch.tensor(timestep)
+        if timestep.ndim == 0:  # a tensor op, not int(): a traced graph keeps the step an input
+            timestep = timestep.to(torch.int64).reshape(1).expand(x.shape[0])
         film = torch.cat([self.step_embed(timestep.to(x.device)), cond], dim=-1)
 
         x = self.inp(x)
