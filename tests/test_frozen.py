@@ -74,6 +74,12 @@ def test_changed_weights_are_traced_again():
         assert torch.equal(after, net(*inputs))
         net.load_state_dict({k: torch.zeros_like(v) for k, v in net.state_dict().items()})
         assert torch.equal(frozen(*inputs), net(*inputs))
+        net.load_state_dict({k: torch.randn_like(v) for k, v in net.state_dict().items()})
+        before = frozen(*inputs)
+        embedding = net.step_embed[0]  # a buffer replaced by a new tensor, as ``.to`` does
+        embedding.freqs = embedding.freqs * 2.0
+        after = frozen(*inputs)
+        assert not torch.equal(before, after) and torch.equal(after, net(*inputs))
 
 
 def test_gradients_training_mode_and_inference_mode_run_the_module_itself():

@@ -47,9 +47,12 @@ from torch import nn
 MAX_GRAPHS = 4  # input shapes kept per weights version (a query's batch, a last partial batch)
 
 
-def _weights_key(module: nn.Module) -> tuple:
-    """Changes whenever any parameter or buffer is replaced or modified in place."""
-    return tuple((t.data_ptr(), t._version) for t in (*module.parameters(), *module.buffers()))
+def _weights_key(modules: list[nn.Module]) -> tuple:
+    """Changes whenever a parameter or buffer of ``modules`` is replaced (``.to``
+    replaces buffers) or modified in place (an optimiser step,
+    ``load_state_dict``, ``copy_``)."""
+    return tuple((t.data_ptr(), t._version) for m in modules
+                 for t in (*m._parameters.values(), *m._buffers.values()) if t is not None)
 
 
 class FrozenDenoiser:
@@ -63,6 +66,9 @@ class FrozenDenoiser:
 
     def __init__(self, module: nn.Module):
         self.module = module
+        # the submodules are listed once: walking the module tree at every call
+        # (``module.parameters()``) cost ~4 ms of a 6 ms U-Net call
+        self._modules = list(module.modules())
         self._weights: tuple | None = None
         self._graphs: dict[tuple, torch.jit.ScriptModule] = {}
         self.untraceable = False  # a graph failed its check: always run the module
@@ -71,8 +77,8 @@ class FrozenDenoiser:
         return FrozenDenoiser(copy.deepcopy(self.module, memo))
 
     def __getstate__(self):  # pickling (spawned workers) drops the graphs as well
-        return {"module": self.module, "_weights": None, "_graphs": {},
-                "untraceable": self.untraceable}
+        return {"module": self.module, "_modules": self._modules, "_weights": None,
+                "_graphs": {}, "untraceable": self.untraceable}
 
     def _usable(self, inputs: tuple) -> bool:
         return (self.enabled and not self.untraceable and not self.module.training
@@ -82,7 +88,7 @@ class FrozenDenoiser:
     def __call__(self, *inputs: torch.Tensor) -> torch.Tensor:
         if not self._usable(inputs):
             return self.module(*inputs)
-        weights = _weights_key(self.module)
+        weights = _weights_key(self._modules)
         if weights != self._weights:
             self._weights, self._graphs = weights, {}
         shapes = tuple((tuple(x.shape), x.dtype) for x in inputs)
