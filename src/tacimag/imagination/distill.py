@@ -274,8 +274,6 @@ def distill_imagination(teacher_folder: str, data: str, out: str, config: Distil
 def _background(model: TactileImagination) -> np.ndarray | None:
     """The background a copy of ``model`` is built with (TacRGB frame; residual TacFF
     mean), in the layout ``TactileImagination`` takes; loaded over by the state dict."""
-    if model.spec.modality == "tacrgb":
-        return model.background.permute(1, 2, 0).numpy()
-    if model.config.force_field_target == "residual":
+    if model.spec.modality == "tacrgb" or model.config.force_field_target == "residual":
         return model.background.permute(1, 2, 0).numpy()
     return None
