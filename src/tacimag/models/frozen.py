@@ -6,8 +6,9 @@ per-call kernel set-up. A traced U-Net drops the first (0.69x the eager call in
 one measurement), and ``torch.jit.freeze`` turns its weights into constants of
 the graph, which the JIT folds and prepares once (0.54x). On the 2-core CPU
 machine a quick-preset U-Net call takes 0.54-0.68x its eager time, and a whole
-query 0.80-0.87x (vision and ``ff_imag``, 1 and 2 threads), with bit-identical
-outputs (BENCHMARKS.md, "Frozen denoisers"). ``torch.compile`` gave the U-Net
+query 0.63-0.86x (vision 0.68-0.74x, ``ff_imag`` with a one-step student
+0.63-0.73x; 1 and 2 threads), with bit-identical outputs (BENCHMARKS.md,
+"frozen denoisers for queries"). ``torch.compile`` gave the U-Net
 call 0.70-0.80x after 30-60 s of compilation per process, which every rollout
 worker would pay.
 
