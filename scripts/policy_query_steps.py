@@ -46,6 +46,7 @@ def main() -> None:
     variants = [("vision", None, True)] + [("ff_imag", n, True) for n in steps]
     if args.eager:
         variants += [(name, n, False) for name, n, _ in variants]
+
     def query(name: str, n: int | None, use_frozen: bool) -> float:
         policy = vision if name == "vision" else imagined
         if name == "ff_imag":
