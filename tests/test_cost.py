@@ -31,6 +31,8 @@ def test_each_unit_costs_what_its_model_says():
     steps = TASKS["pih"].max_episode_steps
     assert costs["collect:pih"] == pytest.approx(10 * steps / 100 / 2)
     assert costs["imagination:pih:tacff"] == pytest.approx(500 * 0.05)
+    # each step imagines the teacher's target for a batch of 64 and trains on it
+    assert costs["distill:pih:tacff"] == pytest.approx(settings.distill_steps * (0.2 + 0.05))
     # timed at batch 64, trained at 32: half the time per step
     assert costs["policy:pih:ff_imag:seed0"] == pytest.approx(1000 * 0.04 * 32 / 64)
     per_step = 1 / 100 + 0.02 / PolicyConfig.preset("quick", "ff_imag").n_action_steps

@@ -181,6 +181,25 @@ def test_fidelity_table_has_the_model_the_baselines_and_the_paper(study):
     assert f"{ff['baseline_zero']['mae_n']:.4f}" in zero
 
 
+def test_the_students_fidelity_is_a_row_beside_its_teachers(study, tmp_path):
+    teacher = json.loads((study[0] / "pih" / "imag-tacff" / "metrics.json").read_text())
+    student = {**teacher, "num_inference_steps": 1,
+               "model": {**teacher["model"], "force_cosine": 0.5}}
+    root = tmp_path / "study"
+    for folder, metrics in (("imag-tacff", teacher), ("imag-tacff-student", student)):
+        (root / "pih" / folder).mkdir(parents=True)
+        (root / "pih" / folder / "metrics.json").write_text(json.dumps(metrics))
+    (root / "study.json").write_text(json.dumps({"tasks": ["pih"], "tactile": ["ff_imag"]}))
+    assert read_study(root).student_fidelity[("pih", "tacff")]["num_inference_steps"] == 1
+    write_report(root)
+    md = (root / "report.md").read_text()
+    row = md_row(md, "pih / its 1-step student (ours, read by the policies)")
+    assert "| 0.500 |" in row
+    # the teacher stays the model of the summary table (the paper's Table III)
+    assert f"{teacher['model']['force_cosine']:.3f}" in md_row(md, "Peg-in-hole (pih)")
+    assert "pih TacFF, student:" in md
+
+
 def test_improvement_and_run_sections(study):
     md = (study[0] / "report.md").read_text()
     assert "| Vision + TacFF | +15.0 | +4.8 |" in md  # 60 - 45; the paper: 29.2 - 24.4

@@ -99,6 +99,43 @@ def test_changed_settings_change_the_hashes_downstream(tmp_path):
         assert a[changed] != b[changed], changed
 
 
+def test_imagined_policies_read_a_distilled_student_unless_told_otherwise(tmp_path):
+    tiny = StudySettings.preset("tiny")
+    units = {u.id: u for u in build_plan(str(tmp_path), TASKS, TACTILE, SEEDS, "quick", tiny)}
+    distill, policy = units["distill:pih:tacff"], units["policy:pih:ff_imag:seed0"]
+    student = str(tmp_path / "pih" / "imag-tacff-student")
+    assert distill.deps == ["imagination:pih:tacff"] and distill.output == student
+    assert distill.command[distill.command.index("--steps") + 1] == str(tiny.distill_steps)
+    assert policy.command[policy.command.index("--imagination") + 1] == student
+    assert "distill:pih:tacff" in policy.deps
+    assert units["eval-imagination:pih:tacff:student"].deps == ["distill:pih:tacff"]
+    assert "eval-imagination:pih:tacff:student" in units["report"].deps
+    # the distillation's length reaches the imagined policy, not the vision one
+    longer = StudySettings(**{**tiny.__dict__, "distill_steps": tiny.distill_steps + 1})
+    a = unit_hashes(list(units.values()))
+    b = unit_hashes(build_plan(str(tmp_path), TASKS, TACTILE, SEEDS, "quick", longer))
+    assert a["imagination:pih:tacff"] == b["imagination:pih:tacff"]
+    assert a["policy:pih:vision:seed0"] == b["policy:pih:vision:seed0"]
+    assert a["policy:pih:ff_imag:seed0"] != b["policy:pih:ff_imag:seed0"]
+
+    # TacRGB students are not measured yet: rgb_imag reads the 10-step model
+    units = {u.id: u for u in build_plan(str(tmp_path), TASKS, ["rgb_imag"], SEEDS, "quick",
+                                         tiny)}
+    assert "distill:pih:tacrgb" not in units
+    policy = units["policy:pih:rgb_imag:seed0"]
+    assert policy.command[policy.command.index("--imagination") + 1] == str(
+        tmp_path / "pih" / "imag-tacrgb")
+
+    teacher_only = StudySettings(**{**tiny.__dict__, "distilled_modalities": ()})
+    units = {u.id: u for u in build_plan(str(tmp_path), TASKS, TACTILE, SEEDS, "quick",
+                                         teacher_only)}
+    assert not [u for u in units.values() if u.kind == "distill"]
+    policy = units["policy:pih:ff_imag:seed0"]
+    assert policy.command[policy.command.index("--imagination") + 1] == str(
+        tmp_path / "pih" / "imag-tacff")
+    assert "imagination:pih:tacff" in policy.deps
+
+
 def test_plan_out_writes_every_unit_with_its_command(tmp_path, capsys):
     plan = tmp_path / "jobs.json"
     assert main(["study", *ARGS, "--out", str(tmp_path / "s"), "--plan-out", str(plan)]) == 0
@@ -136,7 +173,8 @@ def test_ray_tasks_ask_for_the_workers_cpus_and_a_gpu_only_to_train():
     executor = object.__new__(RayExecutor)  # its resource rule, without a cluster
     executor.gpus, executor.node_cpus = 4, 16
     asked = {kind: executor.resources(unit) for kind, unit in units.items()}
-    assert asked["policy"] == asked["imagination"] == {"num_cpus": 1, "num_gpus": 1}
+    assert asked["policy"] == asked["imagination"] == asked["distill"] == {"num_cpus": 1,
+                                                                           "num_gpus": 1}
     assert asked["collect"] == asked["evaluate"] == {"num_cpus": 8, "num_gpus": 0}
     assert asked["report"] == asked["eval-imagination"] == {"num_cpus": 1, "num_gpus": 0}
     executor.gpus, executor.node_cpus = 0, 2  # a CPU cluster of 2-core nodes

@@ -191,7 +191,7 @@ def test_a_unit_before_its_first_item_and_in_an_earlier_phase(tmp_path):
 def test_the_measured_costs_apply_to_the_quick_preset_only():
     quick = measured_costs("quick")
     assert set(quick) == {"collect", "policy", "evaluate", "report", "imagination",
-                          "eval-imagination"}
+                          "eval-imagination", "distill"}
     # the demo's two policies: 320.4 s and 416.5 s, of which 310.5 s and 406.4 s for
     # their 3,000 steps each
     assert quick["policy"] == KindCost(pytest.approx(10.0), pytest.approx(716.9 / 6000))

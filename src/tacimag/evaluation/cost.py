@@ -21,6 +21,8 @@ machine, measured there by ``tacimag bench profile --preset P [--device D]
 ================  ============================================================
 collect           episodes x max episode steps / sim rate / parallel workers
 imagination       steps x step time x (batch / profiled batch)
+distill           steps x (the 64-frame imagination time, the teacher's target,
+                  + a stage-1 training step) x (batch / 64)
 eval-imagination  frames x samples / 64 x the 64-frame imagination time
 policy            steps x step time x (batch / profiled batch)
 evaluate          rollouts x max episode steps x (1 / sim rate + query time /
@@ -140,6 +142,7 @@ def _workers(command: list[str], profile: DeviceProfile) -> float:
 def unit_costs(units: list, profile: DeviceProfile) -> dict[str, float]:
     """Estimated seconds of each unit of a plan on the profiled machine (module docstring)."""
     from tacimag.imagination.config import ImaginationConfig
+    from tacimag.imagination.distill import DistillationConfig
     from tacimag.policy.config import PolicyConfig
     from tacimag.sim import TASKS
 
@@ -161,6 +164,12 @@ def unit_costs(units: list, profile: DeviceProfile) -> dict[str, float]:
                             ImaginationConfig.preset(profile.preset, modality).batch_size)
             costs[unit.id] = (unit.work * profile.imagination_step_s[modality]
                               * batch / profile.imagination_batch)
+        elif unit.kind == "distill":
+            modality = parts[2]
+            batch = _option(command, "--batch-size", DistillationConfig.batch_size)
+            per_64 = (profile.imagination_b64_s[modality]
+                      + profile.imagination_step_s[modality] * 64 / profile.imagination_batch)
+            costs[unit.id] = unit.work * per_64 * batch / 64
         elif unit.kind == "eval-imagination":
             frames = _option(command, "--max-frames", 600) * _option(command, "--samples", 8)
             costs[unit.id] = frames / 64 * profile.imagination_b64_s[parts[2]]

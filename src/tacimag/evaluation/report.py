@@ -6,12 +6,14 @@
     {study}/units/{unit_id}.json                one per finished unit of work (with its duration)
     {study}/data/{task}.zarr                    the task's dataset
     {study}/{task}/imag-{tacff|tacrgb}/         imagination model (+ metrics.json, samples.png...)
+    {study}/{task}/imag-{modality}-student/     its few-step student (+ metrics.json), if any
     {study}/{task}/{tactile}/seed{s}/eval.json  policy evaluation (+ eval/*.mp4 rollout videos)
 
 and writes, next to them, ``report.md``, ``report.html`` and ``figures/``:
 
 1. success rates per configuration x task (the paper's Table I), with group averages;
-2. imagination fidelity per task (the paper's Table III) with the trivial baselines;
+2. imagination fidelity per task (the paper's Table III) with the trivial baselines
+   (and the few-step student the ``*_imag`` policies read, where the study distilled one);
 3. ``figures/improvement.png``: success-rate gain over ``vision`` per task group (Fig. 4);
 4. ``figures/strip_{task}_{modality}.png``: real vs imagined tactile over a held-out
    episode, plus the model folder's ``samples.png`` and ``denoising.png``;
@@ -167,6 +169,8 @@ class Study:
     models: dict[tuple[str, str], Path]  # (task, modality) -> model folder (config.json present)
     units: list[dict]
     warnings: list[str] = field(default_factory=list)
+    # (task, modality) -> metrics.json of the few-step student the *_imag policies read
+    student_fidelity: dict[tuple[str, str], dict] = field(default_factory=dict)
 
 
 def _read_json(path: Path, warnings: list[str]) -> dict | None:
@@ -375,7 +379,7 @@ def read_study(study_dir: str | os.PathLike) -> Study:
                 expected = max(len(set(seeds) | {r.seed for r in results}), len(results))
                 cells[(task, config)] = Cell(results, expected)
 
-    fidelity, models = {}, {}
+    fidelity, models, students = {}, {}, {}
     for task in tasks:
         for mod in MODALITIES:
             folder = root / task / f"imag-{mod}"
@@ -384,6 +388,9 @@ def read_study(study_dir: str | os.PathLike) -> Study:
             m = _read_json(folder / "metrics.json", warnings)
             if m is not None and isinstance(m.get("model"), dict):
                 fidelity[(task, mod)] = m
+            m = _read_json(root / task / f"imag-{mod}-student" / "metrics.json", warnings)
+            if m is not None and isinstance(m.get("model"), dict):
+                students[(task, mod)] = m
 
     units = []
     for path in sorted((root / "units").glob("*.json")):
@@ -392,7 +399,8 @@ def read_study(study_dir: str | os.PathLike) -> Study:
             u.setdefault("id", path.stem)
             units.append(u)
     units.sort(key=lambda u: (str(u.get("started") or ""), str(u.get("id"))))
-    return Study(root, meta, tasks, configs, seeds, cells, fidelity, models, units, warnings)
+    return Study(root, meta, tasks, configs, seeds, cells, fidelity, models, units, warnings,
+                 students)
 
 
 # --------------------------------------------------------------------------- #
@@ -873,11 +881,25 @@ def _fidelity_rows(m: dict, names) -> list[tuple[str, str, dict]]:
     return out
 
 
-def _eval_note(t: str, mod: str, m: dict) -> str:
+def _eval_note(t: str, mod: str, m: dict, who: str = "") -> str:
     eps = m.get("episodes")
-    return (f"{t} {MODALITY_LABELS[mod]}: {m.get('split', '?')} split, {m.get('n_frames', '?')} "
-            f"frames from {len(eps) if isinstance(eps, list) else '?'} episode(s), model step "
+    return (f"{t} {MODALITY_LABELS[mod]}{who}: {m.get('split', '?')} split, "
+            f"{m.get('n_frames', '?')} frames from "
+            f"{len(eps) if isinstance(eps, list) else '?'} episode(s), model step "
             f"{m.get('model_step', '?')}, {m.get('num_inference_steps', '?')} DDIM steps.")
+
+
+def _fidelity_cells(mod: str, m: dict, r: dict, marks: _Footnotes) -> list[TCell]:
+    """One predictor's cells (``r``, a part of metrics.json ``m``) in the detail table."""
+    if mod == "tacff":
+        return [TCell(_num(r.get("force_cosine"))), TCell(_num(r.get("mae_n"), 4)),
+                TCell(_num(r.get("total_normal_mae_n"), 4)), TCell(_num(r.get("contact_accuracy")))]
+    n_contact = r.get("contact_ssim_n_frames")
+    cs = _num(r.get("contact_ssim"), 3)
+    if isinstance(n_contact, int):
+        cs += f" ({n_contact} fr.)"
+    return [TCell(_num(r.get("ssim"))), TCell(cs), TCell(_num(r.get("psnr_db"), 2)),
+            _lpips_cell(m, r, marks)]
 
 
 def fidelity_detail_table(study: Study, mod: str) -> Table:
@@ -900,19 +922,19 @@ def fidelity_detail_table(study: Study, mod: str) -> Table:
         else:
             notes.append(_eval_note(t, mod, m))
             for key, label, r in _fidelity_rows(m, names):
-                if mod == "tacff":
-                    cells = [TCell(_num(r.get("force_cosine"))), TCell(_num(r.get("mae_n"), 4)),
-                             TCell(_num(r.get("total_normal_mae_n"), 4)),
-                             TCell(_num(r.get("contact_accuracy")))]
-                else:
-                    n_contact = r.get("contact_ssim_n_frames")
-                    cs = _num(r.get("contact_ssim"), 3)
-                    if isinstance(n_contact, int):
-                        cs += f" ({n_contact} fr.)"
-                    cells = [TCell(_num(r.get("ssim"))), TCell(cs),
-                             TCell(_num(r.get("psnr_db"), 2)), _lpips_cell(m, r, marks)]
-                rows.append([TCell(f"{t} / {label}", kind="label"), *cells])
+                rows.append([TCell(f"{t} / {label}", kind="label"),
+                             *_fidelity_cells(mod, m, r, marks)])
                 kinds.append("model" if key == "model" else "")
+        student = study.student_fidelity.get((t, mod))
+        if student is not None:
+            notes.append(_eval_note(t, mod, student, who=", student"))
+            n_steps = student.get("num_inference_steps", "?")
+            for _key, label, r in _fidelity_rows(student, names[:1]):
+                label = label.replace("TacImag model (ours)",
+                                      f"its {n_steps}-step student (ours, read by the policies)")
+                rows.append([TCell(f"{t} / {label}", kind="label"),
+                             *_fidelity_cells(mod, student, r, marks)])
+                kinds.append("model")
         if paper is not None:
             if mod == "tacff":
                 cells = [TCell(f"{paper[0]:.3f}", kind="paper"), *[TCell("—", kind="paper")] * 3]

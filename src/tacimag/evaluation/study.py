@@ -1,8 +1,9 @@
 """``tacimag study``: the paper's experiment end to end, as a plan of units.
 
 Each unit is one ``tacimag`` command: collect the demonstrations of a task,
-train and score stage 1 per task and representation, train stage 2 per task
-x configuration x seed, evaluate each policy, write the report. Units form a
+train and score stage 1 per task and representation, distil it into a one-step
+student and score that (the imagination the ``*_imag`` policies read), train
+stage 2 per task x configuration x seed, evaluate each policy, write the report. Units form a
 dependency graph; ``--dry-run`` prints it, ``--plan-out jobs.json`` writes it
 for a cluster scheduler, ``--jobs N`` runs independent units side by side, and
 ``--executor ray`` runs them as tasks on a Ray cluster (``executors``).
@@ -56,6 +57,16 @@ class StudySettings:
     # held-out episodes and beats the nearest-neighbour baseline on contact
     # frames (docs/results.md); ~15-25 min a model on one core
     imagination_steps: int = 5000
+    # The *_imag policies of these representations read a student distilled from the
+    # stage-1 model (``tacimag distill-imagination``) that imagines in
+    # ``imagination_student_steps`` DDIM steps; the others read the 10-step model. TacFF,
+    # one step: within 0.001 in cosine of the teacher on the held-out episodes of five
+    # tasks, about a fifth of its latency, and on pih 153/300 successes for policies on
+    # its fields against 160/300 on the teacher's (docs/imagination.md); 600 steps took
+    # 6-9 min a model on one core. TacRGB's students are not measured yet.
+    distilled_modalities: tuple[str, ...] = ("tacff",)
+    imagination_student_steps: int = 1
+    distill_steps: int = 600
     # 4,000 steps at batch 32: sorting's vision and ff_real policies have
     # plateaued by 3,000 (docs/results.md); ~11 min a policy on one core
     policy_steps: int = 4000
@@ -70,11 +81,14 @@ class StudySettings:
     def preset(cls, name: str) -> StudySettings:
         presets = {
             "quick": cls(),
-            "paper": cls(episodes=100, imagination_steps=50000, policy_steps=100000,
+            # distillation in the quick preset's proportion to stage 1 (600 / 5,000 steps)
+            "paper": cls(episodes=100, imagination_steps=50000, distill_steps=6000,
+                         policy_steps=100000,
                          checkpoint_every=5000, eval_checkpoints=10, eval_inits=50, workers=8,
                          videos=2),
             # a few minutes, for a first look and for tests
-            "tiny": cls(episodes=3, imagination_steps=20, policy_steps=20, policy_batch_size=8,
+            "tiny": cls(episodes=3, imagination_steps=20, distill_steps=4, policy_steps=20,
+                        policy_batch_size=8,
                         checkpoint_every=10, eval_checkpoints=1, eval_inits=2, workers=2,
                         videos=1),
         }
@@ -139,6 +153,20 @@ def build_plan(out: str, tasks: list[str], tactile: list[str], seeds: list[int],
             units.append(Unit(f"eval-imagination:{task}:{modality}", "eval-imagination", [
                 "eval-imagination", "--model", model, "--data", data, "--max-frames", "600"],
                 deps=[f"imagination:{task}:{modality}"]))
+            if modality in s.distilled_modalities:
+                student = str(root / task / f"imag-{modality}-student")
+                units.append(Unit(f"distill:{task}:{modality}", "distill", [
+                    "distill-imagination", "--model", model, "--data", data, "--out", student,
+                    "--preset", model_preset,
+                    "--student-steps", str(s.imagination_student_steps),
+                    "--steps", str(s.distill_steps),
+                    "--checkpoint-every", str(max(1, s.distill_steps // 4))],
+                    deps=[f"imagination:{task}:{modality}"], output=student,
+                    work=s.distill_steps, work_unit="step", wants_gpu=True))
+                units.append(Unit(f"eval-imagination:{task}:{modality}:student",
+                                  "eval-imagination", [
+                    "eval-imagination", "--model", student, "--data", data,
+                    "--max-frames", "600"], deps=[f"distill:{task}:{modality}"]))
         for name in tactile:
             modality, source = TACTILE_CONFIGS[name]
             for seed in seeds:
@@ -148,7 +176,10 @@ def build_plan(out: str, tasks: list[str], tactile: list[str], seeds: list[int],
                            "--seed", str(seed), "--batch-size", str(s.policy_batch_size),
                            "--checkpoint-every", str(s.checkpoint_every)]
                 deps = [f"collect:{task}"]
-                if source == "imagined":
+                if source == "imagined" and modality in s.distilled_modalities:
+                    command += ["--imagination", str(root / task / f"imag-{modality}-student")]
+                    deps.append(f"distill:{task}:{modality}")
+                elif source == "imagined":
                     command += ["--imagination", str(root / task / f"imag-{modality}")]
                     deps.append(f"imagination:{task}:{modality}")
                 units.append(Unit(f"policy:{task}:{name}:seed{seed}", "policy", command,
@@ -253,7 +284,8 @@ def run_unit(root: Path, unit: Unit, unit_hash: str, threads: int | None = None,
     output = Path(cwd or ".") / unit.output if unit.output else None
     if marker.exists():  # stale: its inputs or configuration changed
         marker.unlink()
-        if output is not None and output.exists() and unit.kind in ("imagination", "policy"):
+        retrained = unit.kind in ("imagination", "distill", "policy")
+        if output is not None and output.exists() and retrained:
             # the command refuses a folder trained with other settings: start it afresh
             shutil.rmtree(output)
     started, t0 = _now(), time.time()

@@ -68,6 +68,9 @@ _DEMO = ("results/demo: `tacimag demo`, 2026-12-16, idle 2-core machine, 2 units
          "side (BENCHMARKS.md); bar time from log.jsonl's / eval.json's elapsed time")
 _SORTING = ("results/study-sorting: quick study, 2026-12-16, 2-core machine, 2 units side by "
             "side, the machine shared")
+_FEW_STEP = ("results/few-step-tasks: `tacimag distill-imagination --steps 600`, "
+             "2026-12-21, 2-core machine, 2-3 jobs side by side; log.jsonl's elapsed time, "
+             "start-up not recorded")
 # what units of each kind cost at the quick preset, two side by side on 2 cores
 MEASURED_COSTS: dict[str, MeasuredCost] = {
     # 50 sorting episodes; the log does not split start-up from episodes: all per episode
@@ -80,6 +83,9 @@ MEASURED_COSTS: dict[str, MeasuredCost] = {
     # TacFF, 1,500 steps each (sorting, sorting_blind)
     "imagination": MeasuredCost((461.9, 514.9), (449.4, 494.2), (1500, 1500), _SORTING),
     "eval-imagination": MeasuredCost((20.5, 14.5), (0.0, 0.0), (0, 0), _SORTING),
+    # TacFF, 600 steps each (usb, plug, gear)
+    "distill": MeasuredCost((530.8, 513.6, 362.2), (530.8, 513.6, 362.2), (600, 600, 600),
+                            _FEW_STEP),
 }
 
 
