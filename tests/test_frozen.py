@@ -55,10 +55,32 @@ def test_a_graph_that_keeps_a_value_fixed_is_not_used():
     module = _StepAsPythonNumber().eval()
     frozen = FrozenDenoiser(module)
     x = torch.zeros(2, 3)
-    with torch.no_grad(), pytest.warns(RuntimeWarning, match="does not reproduce"):
+    with torch.no_grad(), pytest.warns(RuntimeWarning, match="could not be shown"):
         assert torch.equal(frozen(x, torch.tensor(5)), x + 5)
     with torch.no_grad():
         assert torch.equal(frozen(x, torch.tensor(9)), x + 9)
+    assert frozen.untraceable and not frozen._graphs
+
+
+class _StepTable(torch.nn.Module):
+    """Looks the step up in a table of 10 rows, so step 9 + 1 is out of range."""
+
+    def __init__(self):
+        super().__init__()
+        self.table = torch.nn.Parameter(torch.randn(10, 3))
+
+    def forward(self, x, t):
+        return x + self.table[t]
+
+
+def test_a_graph_that_cannot_be_checked_is_not_used():
+    module = _StepTable().eval()
+    frozen = FrozenDenoiser(module)
+    x, last = torch.zeros(2, 3), torch.tensor(9)  # the check would ask for row 10
+    with torch.no_grad(), pytest.warns(RuntimeWarning, match="could not be shown"):
+        assert torch.equal(frozen(x, last), module(x, last))
+    with torch.no_grad():
+        assert torch.equal(frozen(x, torch.tensor(3)), module(x, torch.tensor(3)))
     assert frozen.untraceable and not frozen._graphs
 
 

@@ -26,7 +26,8 @@ frozen graph only where that is safe and measured:
   float input halved and shifted, each integer input plus one): a trace
   bakes in any value the forward turns into a Python number (``int(t)``), and
   such a graph would answer every later timestep with the first one's. One
-  that fails is not used: the module runs eagerly from then on, with one
+  that fails, or that cannot be checked because the module refuses those
+  inputs, is not used: the module runs eagerly from then on, with one
   warning;
 * the graph is traced for the inputs' shapes and dtypes and for the weights
   as they are: a parameter or buffer that was replaced (``.to``) or changed in
@@ -102,11 +103,17 @@ class FrozenDenoiser:
                 warnings.simplefilter("ignore", torch.jit.TracerWarning)
                 graph = torch.jit.freeze(torch.jit.trace(self.module, inputs, check_trace=False))
             other = tuple(x * 0.5 + 0.25 if x.is_floating_point() else x + 1 for x in inputs)
-            if not torch.equal(graph(*other), self.module(*other)):
+            try:
+                reproduced = torch.equal(graph(*other), self.module(*other))
+            except (RuntimeError, IndexError, ValueError):
+                # the module refuses the shifted inputs (a step past the end of a table,
+                # say): the graph cannot be checked, so it is not used
+                reproduced = False
+            if not reproduced:
                 self.untraceable = True
-                warnings.warn(f"{type(self.module).__name__}: a frozen graph does not reproduce "
-                              "the module on other inputs (the trace kept a value fixed); "
-                              "running it eagerly", RuntimeWarning, stacklevel=2)
+                warnings.warn(f"{type(self.module).__name__}: a frozen graph could not be shown "
+                              "to reproduce the module on other inputs (the trace may keep a "
+                              "value fixed); running it eagerly", RuntimeWarning, stacklevel=2)
                 return self.module(*inputs)
             self._graphs[shapes] = graph
         return graph(*inputs)
