@@ -3,8 +3,8 @@
 Each unit is one ``tacimag`` command: collect the demonstrations of a task,
 train and score stage 1 per task and representation, distil it into a one-step
 student and score that (the imagination the ``*_imag`` policies read), train
-stage 2 per task x configuration x seed, evaluate each policy, write the report. Units form a
-dependency graph; ``--dry-run`` prints it, ``--plan-out jobs.json`` writes it
+stage 2 per task x configuration x seed, evaluate each policy, write the
+report. Units form a dependency graph; ``--dry-run`` prints it, ``--plan-out jobs.json`` writes it
 for a cluster scheduler, ``--jobs N`` runs independent units side by side, and
 ``--executor ray`` runs them as tasks on a Ray cluster (``executors``).
 
@@ -143,6 +143,11 @@ def build_plan(out: str, tasks: list[str], tactile: list[str], seeds: list[int],
         # a stage-1 model (and its fidelity) for each representation a configuration imagines
         modalities = sorted({TACTILE_CONFIGS[t][0] for t in tactile
                              if TACTILE_CONFIGS[t][1] == "imagined"})
+        # what the *_imag policies of each representation read: (unit, model folder)
+        imagined = {m: (f"distill:{task}:{m}", str(root / task / f"imag-{m}-student"))
+                    if m in s.distilled_modalities else
+                    (f"imagination:{task}:{m}", str(root / task / f"imag-{m}"))
+                    for m in modalities}
         for modality in modalities:
             model = str(root / task / f"imag-{modality}")
             units.append(Unit(f"imagination:{task}:{modality}", "imagination", [
@@ -154,7 +159,7 @@ def build_plan(out: str, tasks: list[str], tactile: list[str], seeds: list[int],
                 "eval-imagination", "--model", model, "--data", data, "--max-frames", "600"],
                 deps=[f"imagination:{task}:{modality}"]))
             if modality in s.distilled_modalities:
-                student = str(root / task / f"imag-{modality}-student")
+                student = imagined[modality][1]
                 units.append(Unit(f"distill:{task}:{modality}", "distill", [
                     "distill-imagination", "--model", model, "--data", data, "--out", student,
                     "--preset", model_preset,
@@ -176,12 +181,10 @@ def build_plan(out: str, tasks: list[str], tactile: list[str], seeds: list[int],
                            "--seed", str(seed), "--batch-size", str(s.policy_batch_size),
                            "--checkpoint-every", str(s.checkpoint_every)]
                 deps = [f"collect:{task}"]
-                if source == "imagined" and modality in s.distilled_modalities:
-                    command += ["--imagination", str(root / task / f"imag-{modality}-student")]
-                    deps.append(f"distill:{task}:{modality}")
-                elif source == "imagined":
-                    command += ["--imagination", str(root / task / f"imag-{modality}")]
-                    deps.append(f"imagination:{task}:{modality}")
+                if source == "imagined":
+                    unit_id, folder = imagined[modality]
+                    command += ["--imagination", folder]
+                    deps.append(unit_id)
                 units.append(Unit(f"policy:{task}:{name}:seed{seed}", "policy", command,
                                   deps=deps, output=run, work=s.policy_steps,
                                   work_unit="step", wants_gpu=True))
