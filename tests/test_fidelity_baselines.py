@@ -315,7 +315,8 @@ def test_study_report_still_reads_the_new_metrics_json():
     rep = M.fidelity_report("tacff", t.real, t.real.copy(), train_mean=t.mean,
                             nn_prediction=t.nn, nn_info=t.info)
     rep = json.loads(json.dumps(rep))
-    study = SimpleNamespace(tasks=["pih"], fidelity={("pih", "tacff"): rep}, models={})
+    study = SimpleNamespace(tasks=["pih"], fidelity={("pih", "tacff"): rep}, models={},
+                            student_fidelity={})
     detail = R.fidelity_detail_table(study, "tacff")
     labels = [r[0].text for r in detail.rows]
     assert "pih / TacImag model (ours)" in labels and "pih / baseline: training mean" in labels
