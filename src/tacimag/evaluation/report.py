@@ -928,10 +928,9 @@ def fidelity_detail_table(study: Study, mod: str) -> Table:
         student = study.student_fidelity.get((t, mod))
         if student is not None:
             notes.append(_eval_note(t, mod, student, who=", student"))
-            n_steps = student.get("num_inference_steps", "?")
-            for _key, label, r in _fidelity_rows(student, names[:1]):
-                label = label.replace("TacImag model (ours)",
-                                      f"its {n_steps}-step student (ours, read by the policies)")
+            name = (f"its {student.get('num_inference_steps', '?')}-step student "
+                    "(ours, read by the policies)")
+            for _key, label, r in _fidelity_rows(student, (("model", name),)):
                 rows.append([TCell(f"{t} / {label}", kind="label"),
                              *_fidelity_cells(mod, student, r, marks)])
                 kinds.append("model")
