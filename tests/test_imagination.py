@@ -97,6 +97,19 @@ def test_imagine_is_deterministic_for_a_generator(trained, data):
     assert not np.array_equal(a, c)
 
 
+
+def test_imagine_samples_in_eval_mode_and_leaves_the_mode_as_it_found_it(trained, data):
+    model = load_pretrained(trained["tacff"])
+    obs = obs_batch(EpisodeStore.open(data))
+    in_eval = model.imagine(obs, generator=torch.Generator().manual_seed(3))
+    model.train()
+    in_train = model.imagine(obs, generator=torch.Generator().manual_seed(3))
+    assert model.training and all(m.training for m in model.modules())
+    np.testing.assert_array_equal(in_eval, in_train)  # it samples in eval mode either way
+    model.eval()
+    model.imagine(obs)
+    assert not any(m.training for m in model.modules())
+
 def test_checkpoint_round_trip_gives_identical_outputs(trained, data, tmp_path):
     copy = tmp_path / "copy"
     shutil.copytree(trained["tacrgb"], copy)

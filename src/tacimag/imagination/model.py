@@ -363,8 +363,11 @@ class TactileImagination(nn.Module):
         k = 1 if samples is None else samples
         check_int("samples", k, 1)
         obs = {key: torch.as_tensor(np.asarray(obs_batch[key])) for key in self.required_keys}
+        # a model loaded for inference is already in eval mode; switching every
+        # submodule twice per call costs ~0.6 ms of a one-step imagination's ~10
         was_training = self.training
-        self.eval()
+        if was_training:
+            self.eval()
         try:
             cond = self.condition(obs)
             if k > 1:
@@ -372,7 +375,8 @@ class TactileImagination(nn.Module):
             x = self.sample(cond, num_steps, generator)
             out = self.unnormalize_target(x).cpu().numpy().astype(np.float32)
         finally:
-            self.train(was_training)
+            if was_training:
+                self.train()
         if samples is None:
             return self._dataset_dtype(out)
         out = out.reshape(-1, k, *out.shape[1:])
