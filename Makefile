@@ -7,7 +7,7 @@ demo:
 
 test:
 	@scripts/setup.sh
-	@.venv/bin/python -m pytest -q
+	@.venv/bin/python -m pytest -q --durations=15
 
 lint:
 	@scripts/setup.sh
