@@ -52,6 +52,10 @@ WORKER = textwrap.dedent('''
         same = all(torch.equal(g, gathered[0]) for g in gathered)
         moved = not torch.equal(gathered[0], start)
         (out / "result.txt").write_text(f"{dist.get_world_size()} {same} {moved}")
+    # leave the group before the interpreter exits: torn down at exit, gloo's threads
+    # can abort a process ("terminate called without an active exception", seen under load)
+    dist.barrier()
+    dist.destroy_process_group()
 ''')
 
 
