@@ -97,7 +97,6 @@ def test_imagine_is_deterministic_for_a_generator(trained, data):
     assert not np.array_equal(a, c)
 
 
-
 def test_imagine_samples_in_eval_mode_and_leaves_the_mode_as_it_found_it(trained, data):
     model = load_pretrained(trained["tacff"])
     obs = obs_batch(EpisodeStore.open(data))
@@ -109,6 +108,7 @@ def test_imagine_samples_in_eval_mode_and_leaves_the_mode_as_it_found_it(trained
     model.eval()
     model.imagine(obs)
     assert not any(m.training for m in model.modules())
+
 
 def test_checkpoint_round_trip_gives_identical_outputs(trained, data, tmp_path):
     copy = tmp_path / "copy"
