@@ -5,18 +5,18 @@ import pytest
 
 from tacimag.sim import TASKS, make
 
-SEEDS = range(20)
+# doing nothing runs every episode to its step limit, and fails the same way
+# from every initial state: a few seeds show it
+ZERO_ACTION_SEEDS = range(5)
 
 
-def rollout(env, seed, policy):
-    obs, info = env.reset(seed=seed)
-    expert = env.task.expert(env, np.random.default_rng(seed))
+def zero_action_episode(env, seed: int) -> bool:
+    env.reset(seed=seed)
     for _ in range(env.max_episode_steps):
-        action = policy(expert, obs, env)
-        obs, _, terminated, truncated, info = env.step(action)
+        _, _, terminated, truncated, info = env.step(np.zeros(env.action_dim))
         if terminated or truncated:
             break
-    return info["success"]
+    return bool(info["success"])
 
 
 @pytest.fixture(scope="module", params=sorted(TASKS))
@@ -27,16 +27,15 @@ def env(request):
     e.close()
 
 
-def test_expert_succeeds_at_least_90_percent(env):
-    successes = [rollout(env, seed, lambda ex, obs, e: ex.act(obs)) for seed in SEEDS]
-    assert np.mean(successes) >= 0.9, f"{env.task.name}: {np.mean(successes):.2f}"
+@pytest.mark.parametrize("task", sorted(TASKS))
+def test_expert_succeeds_at_least_90_percent(task, expert_episodes):
+    successes = [ok for ok, _ in expert_episodes(task)]
+    assert np.mean(successes) >= 0.9, f"{task}: {np.mean(successes):.2f}"
 
 
 def test_zero_action_policy_fails(env):
-    successes = [
-        rollout(env, seed, lambda ex, obs, e: np.zeros(e.action_dim)) for seed in SEEDS
-    ]
-    assert np.mean(successes) < 0.1
+    successes = [zero_action_episode(env, seed) for seed in ZERO_ACTION_SEEDS]
+    assert not any(successes), successes
 
 
 def test_reset_is_seeded(env):

@@ -1,5 +1,5 @@
-"""The assembly tasks ``gear`` and ``bulb``: experts succeed, doing nothing does not,
-resets are seeded, and the mechanisms (teeth that must mesh, a thread) behave.
+"""The assembly tasks ``gear`` and ``bulb``: how the experts react, resets are
+seeded, and the mechanisms (teeth that must mesh, a thread) behave.
 
 The tasks are built directly (the suite's ``TASKS`` registry is not needed).
 """
@@ -14,27 +14,12 @@ from tacimag.sim.tasks import gear as gear_task
 from tacimag.sim.tasks.bulb import BulbInstallation
 from tacimag.sim.tasks.gear import GearAssembly
 
-SEEDS = range(20)
 TASK_CLASSES = {"gear": GearAssembly, "bulb": BulbInstallation}
 
 
 def make_env(name: str) -> TacimagEnv:
     # the experts read privileged state, so the cameras can stay off
     return TacimagEnv(TASK_CLASSES[name](), SimConfig(render_cameras=False))
-
-
-def rollout(env, seed, policy):
-    """Run one episode; returns (success, phases the expert went through)."""
-    obs, info = env.reset(seed=seed)
-    expert = env.task.expert(env, np.random.default_rng(seed))
-    phases = {expert.phase}
-    for _ in range(env.max_episode_steps):
-        action = policy(expert, obs, env)
-        phases.add(expert.phase)
-        obs, _, terminated, truncated, info = env.step(action)
-        if terminated or truncated:
-            break
-    return info["success"], phases
 
 
 @pytest.fixture(scope="module", params=sorted(TASK_CLASSES))
@@ -65,25 +50,18 @@ def test_task_attributes(env):
     assert env.max_episode_steps == (600 if task.name == "bulb" else 200)
 
 
-def test_expert_succeeds_at_least_90_percent(env):
-    results = [rollout(env, seed, lambda ex, obs, e: ex.act(obs)) for seed in SEEDS]
-    successes = [ok for ok, _ in results]
-    assert np.mean(successes) >= 0.9, f"{env.task.name}: {np.mean(successes):.2f}"
-    if env.task.name == "gear":
+@pytest.mark.parametrize("task", sorted(TASK_CLASSES))
+def test_expert_reacts_to_what_it_touches(task, expert_episodes):
+    """Its success rate is checked with every task's (``test_tasks.py``); here, how it got there."""
+    episodes = expert_episodes(task)
+    if task == "gear":
         # the expert's deliberate errors make it touch the shaft top and then the
         # fixed gear's teeth, and it corrects after each contact
-        reacted = [{"centre", "align"} <= phases for _, phases in results]
+        reacted = [{"centre", "align"} <= phases for _, phases in episodes]
         assert np.mean(reacted) >= 0.9
     else:
         # more than one grasp is needed: the expert re-grasps
-        assert all("return" in phases for _, phases in results)
-
-
-def test_zero_action_policy_fails(env):
-    successes = [
-        rollout(env, seed, lambda ex, obs, e: np.zeros(e.action_dim))[0] for seed in SEEDS
-    ]
-    assert np.mean(successes) < 0.1
+        assert all("return" in phases for _, phases in episodes)
 
 
 def test_reset_is_seeded(env):

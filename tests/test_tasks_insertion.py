@@ -1,6 +1,6 @@
-"""The insertion tasks ``usb`` and ``plug``: the expert succeeds, doing nothing
-does not, resets are seeded, the fit is tight and keyed, and touch shows the
-moment the plug meets the port."""
+"""The insertion tasks ``usb`` and ``plug`` (their experts' success, with every
+task's, is in ``test_tasks.py``): the port's pose is seeded, the fit is tight
+and keyed, and touch shows the moment the plug meets the port."""
 
 import numpy as np
 import pytest
@@ -9,8 +9,6 @@ from tacimag.sensors.shading import background
 from tacimag.sim import SimConfig, TacimagEnv
 from tacimag.sim.tasks.plug import PlugInsertion
 from tacimag.sim.tasks.usb import UsbInsertion
-
-SEEDS = range(20)
 
 
 def rollout(env, seed, policy, on_step=None):
@@ -46,26 +44,13 @@ def test_task_api(env):
     assert all(np.all(np.isfinite(v)) for v in state.values())
 
 
-def test_expert_succeeds_at_least_90_percent(env):
-    successes = [rollout(env, seed, expert_policy) for seed in SEEDS]
-    assert np.mean(successes) >= 0.9, f"{env.task.name}: {np.mean(successes):.2f}"
-
-
-def test_zero_action_policy_fails(env):
-    successes = [rollout(env, seed, lambda ex, obs, e: np.zeros(e.action_dim)) for seed in SEEDS]
-    assert np.mean(successes) < 0.1
-
-
-def test_reset_is_seeded(env):
-    first, _ = env.reset(seed=7)
+def test_the_port_pose_is_seeded(env):
+    env.reset(seed=7)
     port_first = env.task.keypoint_targets(env)
-    again, _ = env.reset(seed=7)
+    env.reset(seed=7)
     port_again = env.task.keypoint_targets(env)
-    other, _ = env.reset(seed=8)
-    for key in first:
-        np.testing.assert_array_equal(first[key], again[key])
+    env.reset(seed=8)
     np.testing.assert_array_equal(port_first, port_again)
-    assert not np.array_equal(first["ee_pos"], other["ee_pos"])
     assert not np.allclose(port_first, env.task.keypoint_targets(env))
 
 
