@@ -133,7 +133,7 @@ def test_bulb_thread_couples_depth_and_turns(bulb_env):
     assert slide == pytest.approx(bulb_task.LEAD * hinge, abs=2e-5)
 
 
-def test_bulb_holds_still_and_needs_torque_to_light(bulb_env):
+def test_bulb_holds_still_and_needs_torque_to_be_home(bulb_env):
     env, task = bulb_env, bulb_env.task
     env.reset(seed=1, options={"turns": 0.5})
     before = env.data.qpos[task.hinge_adr]
@@ -142,30 +142,58 @@ def test_bulb_holds_still_and_needs_torque_to_light(bulb_env):
     # joint friction: neither its weight nor the idle gripper screws it in
     assert abs(env.data.qpos[task.hinge_adr] - before) < 0.01
     assert not task.success(env)
-    # seated exactly but not pressed: the light stays off
+    # seated exactly but not pressed: not home, and the light stays off
     env.reset(seed=1, options={"turns": 0.0})
-    env.step(np.zeros(7))
+    _, _, _, _, info = env.step(np.zeros(7))
     assert task.depth_to_go(env) < bulb_task.SEATED_TOLERANCE
-    assert not task.success(env)
+    assert not info["home"] and not task.success(env)
     with pytest.raises(ValueError):
         env.reset(seed=1, options={"turns": -1.0})
 
 
-def test_bulb_lights_up_on_success(bulb_env):
+def test_bulb_is_installed_when_screwed_home_let_go_and_withdrawn(bulb_env):
     env, task = bulb_env, bulb_env.task
     obs, info = env.reset(seed=4, options={"turns": 0.5})
     expert = task.expert(env, np.random.default_rng(4))
     material = env.model.material("bulb_glass").id
     assert env.model.mat_emission[material] == 0 and not info["success"]
-    for _ in range(env.max_episode_steps):
+    home_at = None
+    for step in range(env.max_episode_steps):
         obs, _, terminated, truncated, info = env.step(expert.act(obs))
+        if info["home"] and home_at is None:
+            home_at = step
+            # home, still held: not installed, and the glass does not glow yet
+            assert not info["success"] and env.model.mat_emission[material] == 0
         if terminated or truncated:
             break
-    assert info["success"]
-    assert task.contact_force(env) >= bulb_task.LIGHT_FORCE
+    assert info["success"] and info["home"] and not info["cracked"] and terminated
+    assert step > home_at  # letting go and withdrawing took steps of their own
+    assert max(task.pad_forces(env)) < bulb_task.FREE_FORCE
+    assert env.tcp_pos[2] >= task.glass_centre(env)[2] + bulb_task.WITHDRAWN
     assert env.model.mat_emission[material] > 0
     env.reset(seed=4)
     assert env.model.mat_emission[material] == 0
+
+
+def test_bulb_turned_on_past_home_cracks_and_ends_the_episode(bulb_env):
+    env, task = bulb_env, bulb_env.task
+    obs, info = env.reset(seed=4, options={"turns": 0.5})
+    expert = task.expert(env, np.random.default_rng(4))
+    while not info.get("home"):
+        obs, _, terminated, _, info = env.step(expert.act(obs))
+        assert not terminated
+    forces, shear = [task.contact_force(env)], []
+    for _ in range(30):  # keep turning clockwise, still holding the glass
+        obs, _, terminated, _, info = env.step(np.array([0, 0, 0, 0, 0, -1.0, 1.0]))
+        forces.append(task.contact_force(env))
+        shear.append(np.abs(obs["tactile_ff"][..., 1:]).sum())
+        if terminated:
+            break
+    assert terminated and info["cracked"] and not info["success"]
+    assert forces[-1] > bulb_task.CRACK_FORCE
+    assert 4 <= len(forces) - 1 <= 20  # a few steps past home, not at once
+    # the pads feel the tightening: the shear grows with the tip force
+    assert shear[-1] > 2 * shear[0]
 
 
 @pytest.mark.parametrize(

@@ -12,8 +12,9 @@ where the position delta is scaled by 0.01 m and the axis-angle rotation (world
 frame, about the TCP) by 0.05 rad, and ``g`` (tasks with a gripper) is the
 finger command: -1 fully open (52 mm), +1 closed.
 
-Episodes end by ``terminated`` on the task's success and by ``truncated`` at the
-task's ``max_episode_steps``: the environment owns its time limit (the gymnasium
+Episodes end by ``terminated`` on the task's success or failure (a state it
+cannot succeed from, such as ``bulb``'s cracked glass) and by ``truncated`` at
+the task's ``max_episode_steps``: the environment owns its time limit (the gymnasium
 ids add no ``TimeLimit``). ``render_mode="rgb_array"`` makes ``render()`` the
 front camera image for gymnasium's wrappers (``RecordVideo``), at ``render_fps``
 = the control rate.
@@ -177,10 +178,11 @@ class TacimagEnv(gym.Env):
             mujoco.mj_step(self.model, self.data)
         self._elapsed += 1
         success = bool(self.task.success(self))
+        terminated = success or bool(self.task.failed(self))
         obs = self._observe()
         truncated = self._elapsed >= self.max_episode_steps
         info = {"success": success, **self.task.milestones(self)}
-        return obs, float(success), success, truncated, info
+        return obs, float(success), terminated, truncated, info
 
     def render(self) -> np.ndarray:
         """The front camera image, uint8 H x W x 3 (gymnasium's ``rgb_array`` mode;

@@ -66,6 +66,11 @@ class Task(ABC):
     def success(self, env: TacimagEnv) -> bool:
         """The task's own success test on the current state."""
 
+    def failed(self, env: TacimagEnv) -> bool:
+        """Whether the episode can no longer succeed (e.g. a part broken): it then
+        ends (``terminated``) without success. Called after ``success`` each step."""
+        return False
+
     @abstractmethod
     def expert(self, env: TacimagEnv, rng: np.random.Generator) -> Expert:
         """A scripted expert for the episode that was just reset."""

@@ -17,18 +17,26 @@ the pads grasp, and the thread (0.5 deep) on the base. The cameras see
 low-poly meshes. The gripper starts 30-50 above the glass centre, within 10
 of the bulb's axis, open, with a random yaw within +-90 deg.
 
-Success ("the light comes on"): the bulb is within 0.25 mm (0.1 turn) of its
-seated depth and its tip presses on the bottom contact with at least 1.5 N,
-i.e. it has been screwed home with some torque. The glass then glows (its
-material turns emissive), which the cameras see.
+Success ("installed"): the bulb has been screwed home -- within 0.25 mm (0.1
+turn) of its seated depth with its tip pressing on the bottom contact with at
+least 1.5 N -- and the hand has let go of it (neither pad touches the glass)
+and withdrawn, the TCP 30 mm or more above the glass centre. The glass then
+glows (its material turns emissive; the episode ends there, so the glow never
+tells a policy when to stop). Failure: turned on past home, the tip force
+climbs ~0.9 N per 0.05 rad step; above 12 N the glass cracks and the episode
+ends. Home is a jump of the pads' shear (summed |shear| 0.2-0.6 N while
+turning, ~2.3 N at home, measured) that the cameras do not show: whether to
+turn again or let go and withdraw is the decision touch tells. 12 N leaves a
+policy that executes 8-step action chunks time to see the jump and stop
+(home is 4.5-4.9 N; 7 more steps reach ~11 N).
 
 Expert (privileged state, reacts to contact): it moves above the bulb, opens,
 descends around the glass and closes until both pads feel 1.5 N, turns
 clockwise by 0.6 rad (12 rotation actions of 0.05 rad about world z) while
 following the bulb down, opens until the pads are free, turns back and grasps
-again; it repeats until the tip-contact force reaches the threshold (then it
-stops turning). A cycle takes about 30 steps, 1.5 turns about 480, hence the
-600-step limit.
+again; it repeats until the tip-contact force reaches 1.5 N, then stops
+turning, lets go and withdraws upwards. A cycle takes about 30 steps, 1.5
+turns about 480, hence the 600-step limit.
 """
 
 from __future__ import annotations
@@ -68,6 +76,9 @@ LOOSENESS_TURNS = (0.5, 1.5)
 SEATED_TOLERANCE = 0.00025  # m of slide, 0.1 turn
 LIGHT_FORCE = 1.5  # N on the bottom contact
 TURN_PER_GRASP = 0.6  # rad
+CRACK_FORCE = 12.0  # N on the bottom contact: over-tightened, the glass cracks
+WITHDRAWN = 0.030  # m: the TCP this far above the glass centre has withdrawn
+FREE_FORCE = 0.05  # N: below this on both pads the glass is let go
 GLOW = np.array([1.0, 0.85, 0.35, 1.0])
 UNLIT = np.array([0.93, 0.93, 0.88, 1.0])
 
@@ -196,6 +207,8 @@ class BulbInstallation(Task):
         d.qpos[self.hinge_adr] = hinge
         d.qpos[self.slide_adr] = LEAD * hinge
         self._set_light(env, False)
+        # what happened so far this episode (success and failure latch on them)
+        self.home, self.cracked = False, False
         glass = self.glass_centre_at(socket_xy, LEAD * hinge)
         start = glass + [*rng.uniform(-0.01, 0.01, size=2), rng.uniform(0.03, 0.05)]
         yaw = rng.uniform(-np.pi / 2, np.pi / 2)
@@ -216,19 +229,41 @@ class BulbInstallation(Task):
         """Normal force (N) of the bulb's tip on the socket's bottom contact."""
         return env.geom_contact_force(self.tip_geom, self.contact_geom)
 
+    def pad_forces(self, env) -> list[float]:
+        """Normal force (N) of the glass on the left and the right pad."""
+        return [env.geom_contact_force(env.model.geom(f"gel_{side}").id, self.glass_geom)
+                for side in ("left", "right")]
+
+    def _update(self, env) -> None:
+        """Latch ``home`` (screwed home once) and ``cracked`` (over-tightened once)."""
+        force = self.contact_force(env)
+        self.home |= bool(self.depth_to_go(env) < SEATED_TOLERANCE and force >= LIGHT_FORCE)
+        self.cracked |= bool(force > CRACK_FORCE)
+
     def _set_light(self, env, on: bool) -> None:
         m = env.model
         m.mat_emission[self.glass_material] = 0.8 if on else 0.0
         m.mat_rgba[self.glass_material] = GLOW if on else UNLIT
 
     def success(self, env) -> bool:
-        """Seated and pressed; also switches the light on/off so that cameras see it."""
+        """Screwed home, let go and withdrawn, not cracked; switches the light on."""
         self._ids(env)
-        lit = bool(
-            self.depth_to_go(env) < SEATED_TOLERANCE and self.contact_force(env) >= LIGHT_FORCE
-        )
-        self._set_light(env, lit)
-        return lit
+        self._update(env)
+        withdrawn = env.tcp_pos[2] >= self.glass_centre(env)[2] + WITHDRAWN
+        released = max(self.pad_forces(env)) < FREE_FORCE
+        installed = bool(self.home and not self.cracked and released and withdrawn)
+        self._set_light(env, installed)
+        return installed
+
+    def failed(self, env) -> bool:
+        self._ids(env)
+        self._update(env)
+        return self.cracked
+
+    def milestones(self, env) -> dict[str, bool]:
+        """``home``: screwed home at some step (the motion, whether or not the
+        hand then let go); ``cracked``: turned on past home until the glass cracked."""
+        return {"home": bool(self.home), "cracked": bool(self.cracked)}
 
     def privileged_state(self, env) -> dict[str, np.ndarray]:
         return {
@@ -252,7 +287,8 @@ def _tilt_correction(quat_wxyz: np.ndarray, gain: float = 1.0) -> np.ndarray:
 
 
 class BulbInstallationExpert(Expert):
-    """Grasp, turn 0.6 rad, let go, turn back, grasp again -- until the bulb is home."""
+    """Grasp, turn 0.6 rad, let go, turn back, grasp again -- until the bulb is home;
+    then let go and withdraw."""
 
     def __init__(self, task: BulbInstallation, env, rng: np.random.Generator):
         task._ids(env)
@@ -260,12 +296,10 @@ class BulbInstallationExpert(Expert):
         self.phase = "approach"
         self.timer = 0
         self.grasp_force = 1.5  # N on each pad
-        self.free_force = 0.05  # N: below this on both pads the glass is let go
         self.yaw_grasp = 0.0
-        self.pads = [env.model.geom(f"gel_{s}").id for s in ("left", "right")]
 
     def _pad_forces(self) -> list[float]:
-        return [self.env.geom_contact_force(p, self.task.glass_geom) for p in self.pads]
+        return self.task.pad_forces(self.env)
 
     def act(self, obs) -> np.ndarray:
         env, task = self.env, self.task
@@ -288,16 +322,19 @@ class BulbInstallationExpert(Expert):
             if min(self._pad_forces()) > self.grasp_force and self.timer >= 2:
                 self.phase, self.yaw_grasp = "turn", commanded_yaw
         elif self.phase == "turn":
-            pressed = task.contact_force(env) >= LIGHT_FORCE
-            if not pressed:  # stop turning once the torque has pressed it home
+            if task.contact_force(env) >= LIGHT_FORCE:  # home: stop turning, let go
+                self.phase, self.timer = "let_go", 0
+            else:
                 yaw_goal = self.yaw_grasp - TURN_PER_GRASP
                 if wrap_angle(yaw_goal - commanded_yaw) >= -1e-3:
                     self.phase, self.timer = "release", 0
-        elif self.phase == "release":
+        elif self.phase in ("release", "let_go"):
             grip = -1.0
             self.timer += 1
-            if max(self._pad_forces()) < self.free_force and self.timer >= 2:
-                self.phase = "return"
+            if max(self._pad_forces()) < FREE_FORCE and self.timer >= 2:
+                self.phase = "return" if self.phase == "release" else "withdraw"
+        elif self.phase == "withdraw":  # open, straight up
+            target, grip = glass + [0.0, 0.0, WITHDRAWN + 0.01], -1.0
         else:  # return: turn back with the fingers open, then grasp again
             grip, yaw_goal = -1.0, self.yaw_grasp
             if abs(wrap_angle(yaw_goal - commanded_yaw)) < 1e-3:
