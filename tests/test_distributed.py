@@ -59,7 +59,6 @@ WORKER = textwrap.dedent('''
 ''')
 
 
-@pytest.mark.slow
 def test_two_processes_train_one_model(tmp_path):
     script = tmp_path / "worker.py"
     script.write_text(WORKER)

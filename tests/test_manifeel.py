@@ -139,7 +139,6 @@ def test_right_finger_only_data_is_the_primary_sensor(tmp_path, data):
     assert store.attrs["sensor"]["side"] == "right" and store.attrs["camera"] == "front"
 
 
-@pytest.mark.slow  # 13-22 s on 2 cores: three trainings at ManiFeel's image sizes
 def test_stage_1_and_stage_2_train_on_an_imported_store(imported, tmp_path, capsys):
     from tacimag.imagination.config import ImaginationConfig
     from tacimag.imagination.train import train_imagination

@@ -2,7 +2,8 @@
 and predicts held-out demonstrations far better than the mean action.
 
 The one test here trains a real policy (2,500 steps at batch 32, ~6 min on 2
-idle cores), so it is marked slow; ``make test`` runs it (CI's budget holds it).
+idle cores), so it is marked slow: ``make test-slow`` runs it, CI's 15 minutes
+do not hold it.
 Measured once (2026-12-16, scratch run of the same settings): 8/8 training
 initial states replayed, held-out open-loop ratio 0.24. With a 1,500-step
 schedule it replayed 4/8: the bar is not met with less.
