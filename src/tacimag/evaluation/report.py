@@ -691,7 +691,9 @@ def difference_table(study: Study) -> Table:
                  notes=["Pooled over seeds, checkpoints and initial states; every "
                         "configuration of a task is rolled out from the same initial states. "
                         "Milestones are partial successes (sorting: 'placed' = the ball in "
-                        "either bowl, the motion without the decision)."])
+                        "either bowl, the motion without the decision; bulb: 'home' = "
+                        "screwed home at some step, 'cracked' = turned on past home until "
+                        "the glass cracked)."])
 
 
 def improvement_table(study: Study, gains: dict) -> Table:

@@ -191,6 +191,7 @@ class BulbInstallation(Task):
         self.contact_geom = m.geom("socket_contact").id
         self.glass_geom = m.geom("bulb_glass").id
         self.glass_material = m.material("bulb_glass").id
+        self.pad_geoms = [m.geom(f"gel_{side}").id for side in ("left", "right")]
 
     def reset(self, env, rng: np.random.Generator, options: dict | None = None) -> None:
         """Options: ``turns`` (float) fixes how many turns the bulb is short of seated."""
@@ -231,8 +232,7 @@ class BulbInstallation(Task):
 
     def pad_forces(self, env) -> list[float]:
         """Normal force (N) of the glass on the left and the right pad."""
-        return [env.geom_contact_force(env.model.geom(f"gel_{side}").id, self.glass_geom)
-                for side in ("left", "right")]
+        return [env.geom_contact_force(pad, self.glass_geom) for pad in self.pad_geoms]
 
     def _update(self, env) -> None:
         """Latch ``home`` (screwed home once) and ``cracked`` (over-tightened once)."""
