@@ -118,13 +118,13 @@ def test_imagined_policies_read_a_distilled_student_unless_told_otherwise(tmp_pa
     assert a["policy:pih:vision:seed0"] == b["policy:pih:vision:seed0"]
     assert a["policy:pih:ff_imag:seed0"] != b["policy:pih:ff_imag:seed0"]
 
-    # TacRGB students are not measured yet: rgb_imag reads the 10-step model
+    # rgb_imag reads its TacRGB student the same way
     units = {u.id: u for u in build_plan(str(tmp_path), TASKS, ["rgb_imag"], SEEDS, "quick",
                                          tiny)}
-    assert "distill:pih:tacrgb" not in units
+    assert units["distill:pih:tacrgb"].deps == ["imagination:pih:tacrgb"]
     policy = units["policy:pih:rgb_imag:seed0"]
     assert policy.command[policy.command.index("--imagination") + 1] == str(
-        tmp_path / "pih" / "imag-tacrgb")
+        tmp_path / "pih" / "imag-tacrgb-student")
 
     teacher_only = StudySettings(**{**tiny.__dict__, "distilled_modalities": ()})
     units = {u.id: u for u in build_plan(str(tmp_path), TASKS, TACTILE, SEEDS, "quick",

@@ -63,8 +63,10 @@ class StudySettings:
     # one step: within 0.001 in cosine of the teacher on the held-out episodes of five
     # tasks, about a fifth of its latency, and on pih 153/300 successes for policies on
     # its fields against 160/300 on the teacher's (docs/imagination.md); 600 steps took
-    # 6-9 min a model on one core. TacRGB's students are not measured yet.
-    distilled_modalities: tuple[str, ...] = ("tacff",)
+    # 6-9 min a model on one core. TacRGB, one step (sorting): SSIM 0.950 against the
+    # teacher's 0.950 at 10 steps, 0.14 of its latency; 600 steps took 33 min beside
+    # two trainings. No rgb_imag policy on a TacRGB student has been rolled out yet.
+    distilled_modalities: tuple[str, ...] = ("tacff", "tacrgb")
     imagination_student_steps: int = 1
     distill_steps: int = 600
     # 4,000 steps at batch 32: sorting's vision and ff_real policies have
