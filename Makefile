@@ -7,7 +7,7 @@ demo:
 
 # CI runs `make test` (under 15 minutes on 2 cores); the tests marked slow
 # (a policy trained to replay its demonstrations, whole studies killed and
-# resumed: ~10 minutes more) run with `make test-slow`.
+# resumed: ~7 minutes more) run with `make test-slow`.
 test:
 	@scripts/setup.sh
 	@.venv/bin/python -m pytest -q -m "not slow" --durations=15
