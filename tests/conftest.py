@@ -44,7 +44,7 @@ def expert_episodes():
     return episodes
 
 
-def _expert_episode(env, seed):
+def _expert_episode(env, seed: int) -> tuple[bool, set[str]]:
     obs, info = env.reset(seed=seed)
     expert = env.task.expert(env, np.random.default_rng(seed))
     phases = {getattr(expert, "phase", None)}

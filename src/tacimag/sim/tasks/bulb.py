@@ -256,8 +256,7 @@ class BulbInstallation(Task):
         return installed
 
     def failed(self, env) -> bool:
-        self._ids(env)
-        self._update(env)
+        # latched by ``success``, which the env calls first each step
         return self.cracked
 
     def milestones(self, env) -> dict[str, bool]:
@@ -298,9 +297,6 @@ class BulbInstallationExpert(Expert):
         self.grasp_force = 1.5  # N on each pad
         self.yaw_grasp = 0.0
 
-    def _pad_forces(self) -> list[float]:
-        return self.task.pad_forces(self.env)
-
     def act(self, obs) -> np.ndarray:
         env, task = self.env, self.task
         tcp, glass = env.tcp_pos, task.glass_centre(env)
@@ -319,7 +315,7 @@ class BulbInstallationExpert(Expert):
                 self.phase, self.timer = "close", 0
         elif self.phase == "close":
             self.timer += 1
-            if min(self._pad_forces()) > self.grasp_force and self.timer >= 2:
+            if min(task.pad_forces(env)) > self.grasp_force and self.timer >= 2:
                 self.phase, self.yaw_grasp = "turn", commanded_yaw
         elif self.phase == "turn":
             if task.contact_force(env) >= LIGHT_FORCE:  # home: stop turning, let go
@@ -331,7 +327,7 @@ class BulbInstallationExpert(Expert):
         elif self.phase in ("release", "let_go"):
             grip = -1.0
             self.timer += 1
-            if max(self._pad_forces()) < FREE_FORCE and self.timer >= 2:
+            if max(task.pad_forces(env)) < FREE_FORCE and self.timer >= 2:
                 self.phase = "return" if self.phase == "release" else "withdraw"
         elif self.phase == "withdraw":  # open, straight up
             target, grip = glass + [0.0, 0.0, WITHDRAWN + 0.01], -1.0
