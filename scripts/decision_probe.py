@@ -13,6 +13,10 @@ cross-validation) from that observation to the decision:
 * ``sorting``, ``sorting_blind``: the ball's identity (which bowl), at the
   first step the pads feel the ball, before the expert lifts it. Score: the
   held-out accuracy (a blind guess: the larger class's share).
+* ``bulb``: whether the bulb is home (stop turning, let go) or not (turn
+  again): two observations per episode, the step the expert finds home and
+  the step before it, when it turned once more. Score: the held-out accuracy
+  (a blind guess: 0.5).
 
 A linear probe is a lower bound on what a policy's encoder can read.
 ``--imagination MODEL`` adds the stage-1 model's imagined tactile as one more
@@ -27,6 +31,8 @@ expert corrects, or shows in the one frame of the touch only.
     python scripts/decision_probe.py --task pih --episodes 300 [--after 3]
     python scripts/decision_probe.py --task pih --episodes 200 --first-seed 50000 \
         --imagination runs/imag-pih
+    python scripts/decision_probe.py --task bulb --episodes 60 --first-seed 50000 \
+        --imagination runs/imag-bulb
 """
 
 from __future__ import annotations
@@ -42,8 +48,12 @@ SENSORS = ("rgb_wrist", "rgb_front", "tactile_ff", "tactile_rgb")
 # proprioception the policies observe: the controller's target minus the TCP (both
 # observed), which the stage-1 model reads as its tracking error
 TRACKING = "ee_target_pos - ee_pos"
+# every proprioceptive key a policy observes, side by side
+PROPRIOCEPTION = ("ee_pos", "ee_quat", "ee_target_pos", "gripper")
+PROPRIO = "proprioception"
 INSERTION = ("pih", "usb", "plug")
 SORTING = ("sorting", "sorting_blind")
+STOPPING = ("bulb",)
 
 
 def needed_correction(env) -> np.ndarray:
@@ -56,27 +66,54 @@ def needed_correction(env) -> np.ndarray:
 
 def record(task: str, episodes: int, after: int = 0, first_seed: int = 0,
            raw_keys: tuple[str, ...] = ()
-           ) -> tuple[dict[str, np.ndarray], np.ndarray, dict[str, np.ndarray]]:
-    """Observations at the decision, the decision, and the raw frames:
-    (sensor -> (N, D), (N, k), key -> (N, ...)).
+           ) -> tuple[dict[str, np.ndarray], np.ndarray, dict[str, np.ndarray], np.ndarray]:
+    """Observations at the decision, the decision, the raw frames and the episodes:
+    (sensor -> (N, D), (N, k), key -> (N, ...), (N,)).
 
     ``raw_keys`` (an imagination model's inputs) are kept as observed, unflattened.
 
     With ``after`` > 0 (insertion tasks): the observation that many steps after
     the decision, and the correction still needed then; episodes whose
     correction is over by then are left out.
+    ``bulb`` gives two rows per episode (the step before home, then home).
+    Returns a fourth array too: each row's episode (N,), so that the probe
+    holds out whole episodes.
     """
     env = make(task)
-    observed = {key: [] for key in SENSORS + (TRACKING,)}
+    observed = {key: [] for key in SENSORS + (TRACKING, PROPRIO)}
     raw = {key: [] for key in raw_keys}
-    decisions = []
+    decisions, episode_of = [], []
+
+    def keep(obs: dict, decision: np.ndarray, seed: int) -> None:
+        for key in SENSORS:
+            observed[key].append(obs[key].astype(np.float32).ravel())
+        observed[TRACKING].append(tracking_error(
+            {k: np.asarray(obs[k], np.float32)[None] for k in TRACKING_KEYS})[0])
+        observed[PROPRIO].append(np.concatenate(
+            [np.asarray(obs[k], np.float32).ravel() for k in PROPRIOCEPTION]))
+        for key in raw_keys:
+            raw[key].append(np.array(obs[key]))
+        decisions.append(decision)
+        episode_of.append(seed)
+
     for seed in range(first_seed, first_seed + episodes):
         obs, _ = env.reset(seed=seed)
         expert = env.task.expert(env, np.random.default_rng(seed))
         since = None  # steps since the decision
+        previous = obs
         for _ in range(env.task.max_episode_steps):
             before = expert.phase
-            obs, *_ = env.step(expert.act(obs))
+            action = expert.act(obs)
+            if task in STOPPING:
+                # the expert reads home (privileged) from the observation it acts on
+                if before == "turn" and expert.phase == "let_go":
+                    keep(previous, np.array([-1.0]), seed)  # it turned once more
+                    keep(obs, np.array([1.0]), seed)  # home: it stops
+                    break
+                previous = obs
+                obs, *_ = env.step(action)
+                continue
+            obs, *_ = env.step(action)
             if task in INSERTION:
                 if since is None and before == "descend" and expert.phase == "correct":
                     since = 0
@@ -91,27 +128,23 @@ def record(task: str, episodes: int, after: int = 0, first_seed: int = 0,
                 decided = before == "close" and obs["tactile_ff"][..., 0].sum() > 0.5
                 decision = np.array([1.0 if env.task.identity == "golf" else -1.0])
             if decided:
-                for key in SENSORS:
-                    observed[key].append(obs[key].astype(np.float32).ravel())
-                observed[TRACKING].append(tracking_error(
-                    {k: np.asarray(obs[k], np.float32)[None] for k in TRACKING_KEYS})[0])
-                for key in raw_keys:
-                    raw[key].append(np.array(obs[key]))
-                decisions.append(decision)
+                keep(obs, decision, seed)
                 break
     env.close()
     return ({k: np.array(v) for k, v in observed.items()}, np.array(decisions),
-            {k: np.stack(v) for k, v in raw.items()})
+            {k: np.stack(v) for k, v in raw.items()}, np.array(episode_of))
 
 
-def ridge_predictions(features: np.ndarray, targets: np.ndarray, lam: float = 100.0,
-                      folds: int = 5) -> np.ndarray:
-    """Held-out predictions (N, k) of a ridge probe on standardised features.
+def ridge_predictions(features: np.ndarray, targets: np.ndarray, groups: np.ndarray,
+                      lam: float = 100.0, folds: int = 5) -> np.ndarray:
+    """Held-out predictions (N, k) of a ridge probe on standardised features,
+    every group (N,) (an episode) held out whole.
 
     Kernel form: the features (up to 57,600) far outnumber the episodes.
     """
     predictions = np.zeros_like(targets)
-    fold_of = np.arange(len(features)) % folds
+    _, group_index = np.unique(groups, return_inverse=True)
+    fold_of = group_index % folds
     for fold in range(folds):
         test = fold_of == fold
         mean, std = features[~test].mean(0), features[~test].std(0) + 1e-6
@@ -124,7 +157,7 @@ def ridge_predictions(features: np.ndarray, targets: np.ndarray, lam: float = 10
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--task", required=True, choices=INSERTION + SORTING)
+    parser.add_argument("--task", required=True, choices=INSERTION + SORTING + STOPPING)
     parser.add_argument("--episodes", type=int, default=300)
     parser.add_argument("--after", type=int, default=0,
                         help="insertion tasks: probe this many steps after the first touch")
@@ -139,23 +172,27 @@ def main() -> None:
 
         model = load_pretrained(args.imagination)
     inputs = model.required_keys if model is not None else ()
-    observed, decisions, raw = record(args.task, args.episodes, args.after, args.first_seed,
-                                      inputs)
-    print(f"{args.task}: {len(decisions)} decisions from {args.episodes} expert episodes")
-    sensors = SENSORS + (TRACKING,)
+    observed, decisions, raw, episode_of = record(args.task, args.episodes, args.after,
+                                                  args.first_seed, inputs)
+    print(f"{args.task}: {len(decisions)} decisions from {len(set(episode_of))} of "
+          f"{args.episodes} expert episodes")
+    sensors = SENSORS + (TRACKING, PROPRIO)
     if model is not None:
         imagined = model.imagine_dataset(raw, samples=1, seed=0)[:, 0]
         name = f"imagined {model.spec.modality}"
         observed[name] = imagined.reshape(len(imagined), -1).astype(np.float32)
         sensors += (name,)
     for key in sensors:
-        predicted = ridge_predictions(observed[key], decisions)
+        predicted = ridge_predictions(observed[key], decisions, episode_of)
         if args.task in INSERTION:
             cosine = (predicted * decisions).sum(1) / (
                 np.linalg.norm(predicted, axis=1) * np.linalg.norm(decisions, axis=1) + 1e-12)
             angle = np.degrees(np.arccos(np.clip(cosine, -1.0, 1.0)))
             print(f"  {key:22s} median angle error {np.median(angle):5.1f} deg, "
                   f"within 45 deg {np.mean(angle < 45):.2f}")
+        elif args.task in STOPPING:
+            accuracy = np.mean(np.sign(predicted[:, 0]) == decisions[:, 0])
+            print(f"  {key:22s} home-or-not accuracy {accuracy:.2f} (blind guess 0.50)")
         else:
             accuracy = np.mean(np.sign(predicted[:, 0]) == decisions[:, 0])
             majority = max(np.mean(decisions[:, 0] > 0), np.mean(decisions[:, 0] < 0))
