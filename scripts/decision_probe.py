@@ -31,7 +31,7 @@ expert corrects, or shows in the one frame of the touch only.
     python scripts/decision_probe.py --task pih --episodes 300 [--after 3]
     python scripts/decision_probe.py --task pih --episodes 200 --first-seed 50000 \
         --imagination runs/imag-pih
-    python scripts/decision_probe.py --task bulb --episodes 60 --first-seed 50000 \
+    python scripts/decision_probe.py --task bulb --episodes 80 --first-seed 50000 \
         --imagination runs/imag-bulb
 """
 
@@ -75,9 +75,8 @@ def record(task: str, episodes: int, after: int = 0, first_seed: int = 0,
     With ``after`` > 0 (insertion tasks): the observation that many steps after
     the decision, and the correction still needed then; episodes whose
     correction is over by then are left out.
-    ``bulb`` gives two rows per episode (the step before home, then home).
-    Returns a fourth array too: each row's episode (N,), so that the probe
-    holds out whole episodes.
+    ``bulb`` gives two rows per episode (the step before home, then home); the
+    episodes (N,) let the probe hold out whole episodes.
     """
     env = make(task)
     observed = {key: [] for key in SENSORS + (TRACKING, PROPRIO)}
@@ -190,13 +189,12 @@ def main() -> None:
             angle = np.degrees(np.arccos(np.clip(cosine, -1.0, 1.0)))
             print(f"  {key:22s} median angle error {np.median(angle):5.1f} deg, "
                   f"within 45 deg {np.mean(angle < 45):.2f}")
-        elif args.task in STOPPING:
-            accuracy = np.mean(np.sign(predicted[:, 0]) == decisions[:, 0])
-            print(f"  {key:22s} home-or-not accuracy {accuracy:.2f} (blind guess 0.50)")
         else:
             accuracy = np.mean(np.sign(predicted[:, 0]) == decisions[:, 0])
             majority = max(np.mean(decisions[:, 0] > 0), np.mean(decisions[:, 0] < 0))
-            print(f"  {key:22s} identity accuracy {accuracy:.2f} (majority class {majority:.2f})")
+            decision = "home-or-not" if args.task in STOPPING else "identity"
+            print(f"  {key:22s} {decision} accuracy {accuracy:.2f} "
+                  f"(majority class {majority:.2f})")
 
 
 if __name__ == "__main__":
