@@ -13,10 +13,12 @@ cross-validation) from that observation to the decision:
 * ``sorting``, ``sorting_blind``: the ball's identity (which bowl), at the
   first step the pads feel the ball, before the expert lifts it. Score: the
   held-out accuracy (a blind guess: the larger class's share).
-* ``bulb``: whether the bulb is home (stop turning, let go) or not (turn
-  again): two observations per episode, the step the expert finds home and
-  the step before it, when it turned once more. Score: the held-out accuracy
-  (a blind guess: 0.5).
+* ``bulb`` and ``gear``: a switch the expert makes on a contact: whether the
+  bulb is home (stop turning, let go) or not (turn again); whether the gear's
+  teeth have met the fixed gear's (stop lowering, turn into phase) or not
+  (lower again). Two observations per episode, the step the expert switches
+  and the step before it, when it went on. Score: the held-out accuracy (a
+  blind guess: 0.5).
 
 A linear probe is a lower bound on what a policy's encoder can read.
 ``--imagination MODEL`` adds the stage-1 model's imagined tactile as one more
@@ -33,6 +35,7 @@ expert corrects, or shows in the one frame of the touch only.
         --imagination runs/imag-pih
     python scripts/decision_probe.py --task bulb --episodes 80 --first-seed 50000 \
         --imagination runs/imag-bulb
+    python scripts/decision_probe.py --task gear --episodes 80 --first-seed 50000
 """
 
 from __future__ import annotations
@@ -53,7 +56,9 @@ PROPRIOCEPTION = ("ee_pos", "ee_quat", "ee_target_pos", "gripper")
 PROPRIO = "proprioception"
 INSERTION = ("pih", "usb", "plug")
 SORTING = ("sorting", "sorting_blind")
-STOPPING = ("bulb",)
+# task -> (the decision, the expert's phase before the switch, after it)
+SWITCHES = {"bulb": ("home-or-not", "turn", "let_go"),
+            "gear": ("teeth-met-or-not", "descend_teeth", "align")}
 
 
 def needed_correction(env) -> np.ndarray:
@@ -75,8 +80,8 @@ def record(task: str, episodes: int, after: int = 0, first_seed: int = 0,
     With ``after`` > 0 (insertion tasks): the observation that many steps after
     the decision, and the correction still needed then; episodes whose
     correction is over by then are left out.
-    ``bulb`` gives two rows per episode (the step before home, then home); the
-    episodes (N,) let the probe hold out whole episodes.
+    ``bulb`` and ``gear`` give two rows per episode (the step before the switch,
+    then the switch); the episodes (N,) let the probe hold out whole episodes.
     """
     env = make(task)
     observed = {key: [] for key in SENSORS + (TRACKING, PROPRIO)}
@@ -103,11 +108,13 @@ def record(task: str, episodes: int, after: int = 0, first_seed: int = 0,
         for _ in range(env.task.max_episode_steps):
             before = expert.phase
             action = expert.act(obs)
-            if task in STOPPING:
-                # the expert reads home (privileged) from the observation it acts on
-                if before == "turn" and expert.phase == "let_go":
-                    keep(previous, np.array([-1.0]), seed)  # it turned once more
-                    keep(obs, np.array([1.0]), seed)  # home: it stops
+            if task in SWITCHES:
+                # the expert reads the contact (privileged) from the state of the
+                # observation it acts on
+                _, switch_from, switch_to = SWITCHES[task]
+                if before == switch_from and expert.phase == switch_to:
+                    keep(previous, np.array([-1.0]), seed)  # it went on once more
+                    keep(obs, np.array([1.0]), seed)  # it switches
                     break
                 previous = obs
                 obs, *_ = env.step(action)
@@ -156,7 +163,7 @@ def ridge_predictions(features: np.ndarray, targets: np.ndarray, groups: np.ndar
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--task", required=True, choices=INSERTION + SORTING + STOPPING)
+    parser.add_argument("--task", required=True, choices=INSERTION + SORTING + tuple(SWITCHES))
     parser.add_argument("--episodes", type=int, default=300)
     parser.add_argument("--after", type=int, default=0,
                         help="insertion tasks: probe this many steps after the first touch")
@@ -192,7 +199,7 @@ def main() -> None:
         else:
             accuracy = np.mean(np.sign(predicted[:, 0]) == decisions[:, 0])
             majority = max(np.mean(decisions[:, 0] > 0), np.mean(decisions[:, 0] < 0))
-            decision = "home-or-not" if args.task in STOPPING else "identity"
+            decision = SWITCHES[args.task][0] if args.task in SWITCHES else "identity"
             print(f"  {key:22s} {decision} accuracy {accuracy:.2f} "
                   f"(majority class {majority:.2f})")
 
