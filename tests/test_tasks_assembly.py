@@ -109,6 +109,27 @@ def test_gear_out_of_phase_is_stopped_by_the_teeth(gear_env, offset):
     assert not ok and height > 0.005
 
 
+def test_gear_milestones_latch_in_order_on_an_expert_episode(gear_env):
+    """``lifted`` comes before ``on_shaft``, both before success, and they stay set;
+    a reset clears them."""
+    env = gear_env
+    obs, info = env.reset(seed=1)
+    assert env.task.milestones(env) == {"lifted": False, "on_shaft": False}
+    expert = env.task.expert(env, np.random.default_rng(1))
+    first = {}
+    for step in range(env.max_episode_steps):
+        obs, _, terminated, truncated, info = env.step(expert.act(obs))
+        for key in ("lifted", "on_shaft", "success"):
+            if info[key]:
+                first.setdefault(key, step)
+        if terminated or truncated:
+            break
+    assert info["success"] and info["lifted"] and info["on_shaft"]
+    assert first["lifted"] < first["on_shaft"] < first["success"]
+    env.reset(seed=1)
+    assert env.task.milestones(env) == {"lifted": False, "on_shaft": False}
+
+
 def test_gear_geometry():
     assert 0 < 2 * (gear_task.BORE_RADIUS - gear_task.SHAFT_RADIUS) <= 0.001
     # a tooth reaches into the fixed gear's gaps but clears its root

@@ -25,7 +25,10 @@ the gear by two opposite teeth, feel a tooth tip and its edges.
 Success (keypoint distance, as in ManiFeel): the moving gear's centre lies
 within 3 mm of its seated pose on the shaft (centre 23 above the table), it is
 flat (tilt below 10 deg) and its teeth are in phase with the fixed gear's gaps
-(within 6 deg): it is on the shaft and meshing.
+(within 6 deg): it is on the shaft and meshing. Milestones, the motion apart
+from the meshing: ``lifted`` (the gear's centre has been 15 mm above its place
+on the stand) and ``on_shaft`` (its bore has been around the shaft: the
+centre within 2 mm of the shaft's axis and below the shaft's top).
 
 Expert (privileged state, reacts to contact): it turns the open gripper so that
 after the final alignment its fingers will lie across the line between the
@@ -83,6 +86,8 @@ SUCCESS_PHASE = np.deg2rad(6.0)
 SUCCESS_TILT = np.deg2rad(10.0)
 CARRY_Z = 0.070  # gear centre while carried: its bottom 25 mm above the shaft top
 PRESS_DEPTH = 0.0002  # m below the TCP the expert holds its target while correcting
+LIFTED = 0.015  # m: the gear's centre this far above its place on the stand is lifted
+ON_SHAFT_LATERAL = 0.002  # m: the gear's centre this near the shaft's axis is on it
 
 
 def contact_force_between(env, geoms_a: np.ndarray, geoms_b: np.ndarray) -> float:
@@ -339,6 +344,7 @@ class GearAssembly(Task):
             [*(stand_xy + rng.uniform(-0.03, 0.03, size=2)), rng.uniform(0.09, 0.12)]
         )
         start_open(env, start)
+        self.lifted, self.on_shaft = False, False
 
     def gear_pos(self, env) -> np.ndarray:
         return env.body_pos("gear")
@@ -354,7 +360,15 @@ class GearAssembly(Task):
         """Signed angle (rad) to turn the gear by so that a tooth points at the fixed gear."""
         return wrap_angle(self.assembly_yaw - self.gear_yaw(env), TOOTH_PERIOD)
 
+    def _update(self, env) -> None:
+        """Latch the milestones ``lifted`` and ``on_shaft`` (reached once)."""
+        gear, seat = self.gear_pos(env), self.seat_pos(env)
+        self.lifted |= bool(gear[2] > STAND_HEIGHT + GEAR_HALF_THICKNESS + LIFTED)
+        self.on_shaft |= bool(np.linalg.norm(gear[:2] - seat[:2]) < ON_SHAFT_LATERAL
+                              and gear[2] < SHAFT_TOP)
+
     def success(self, env) -> bool:
+        self._update(env)  # the env calls success first each step
         distance = np.linalg.norm(self.gear_pos(env) - self.seat_pos(env))
         tilt = np.arccos(np.clip(env.data.body("gear").xmat[8], -1.0, 1.0))
         return bool(
@@ -362,6 +376,11 @@ class GearAssembly(Task):
             and tilt < SUCCESS_TILT
             and abs(self.phase_error(env)) < SUCCESS_PHASE
         )
+
+    def milestones(self, env) -> dict[str, bool]:
+        """``lifted``: off its stand at some step; ``on_shaft``: its bore around the
+        shaft at some step (whether or not it then meshed and went down)."""
+        return {"lifted": bool(self.lifted), "on_shaft": bool(self.on_shaft)}
 
     def privileged_state(self, env) -> dict[str, np.ndarray]:
         return {
