@@ -190,6 +190,19 @@ def test_downsample_grey():
     np.testing.assert_allclose(M.downsample_grey(flat, 4), 128 / 255, atol=1e-6)
 
 
+def test_load_frames_reads_a_key_named_twice_once(tmp_path):
+    from tacimag.data.frames import load_frames
+    from tacimag.data.store import EpisodeStore
+
+    store = EpisodeStore.create(str(tmp_path / "d.zarr"), {"task": "x", "action_dim": 6})
+    for length in (3, 4):
+        store.add_episode({"ee_pos": np.full((length, 3), length, np.float32),
+                           "action": np.zeros((length, 6), np.float32)})
+    frames = load_frames(store, ["ee_pos", "action", "ee_pos"], [0, 1])
+    assert len(frames["ee_pos"]) == len(frames["episode"]) == 7
+    np.testing.assert_array_equal(frames["ee_pos"][:, 0], [3, 3, 3, 4, 4, 4, 4])
+
+
 def test_fidelity_nn_baseline_reads_the_training_episodes(tmp_path):
     from tacimag.data.frames import load_frames
     from tacimag.data.store import EpisodeStore

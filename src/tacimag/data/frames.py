@@ -51,7 +51,11 @@ def state_keys(store: EpisodeStore) -> tuple[str, ...]:
 
 
 def load_frames(store: EpisodeStore, keys: list[str], episodes: list[int]) -> dict[str, np.ndarray]:
-    """Concatenate ``keys`` over ``episodes``; adds ``episode`` (int) and ``t`` (int) per row."""
+    """Concatenate ``keys`` over ``episodes``; adds ``episode`` (int) and ``t`` (int) per row.
+
+    A key named twice is read once (else its rows would repeat and fall out of step
+    with the other keys')."""
+    keys = list(dict.fromkeys(keys))
     for key in keys:
         if key not in store.keys():
             raise DatasetError(store.path, f"has no key {key!r} (keys: {sorted(store.keys())})")
