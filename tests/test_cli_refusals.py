@@ -82,6 +82,7 @@ def test_train_imagination_leaves_an_existing_folder_alone(tmp_path, capsys, dat
     (["--camera", "rgb_wrist", "rgb_wrist"], "cameras must be distinct camera keys"),
     (["--camera", "rgb_side"], "has no camera key 'rgb_side'"),
     (["--state-keys", "ee_quat"], "state_keys must include it"),
+    (["--down-dims", "32", "0"], "down_dims must hold integers >= 1"),
 ])
 def test_train_policy_refuses_bad_numbers(tmp_path, capsys, data, extra, expected):
     out = tmp_path / "run"

@@ -472,7 +472,9 @@ def cmd_train_policy(args) -> int:
                                    ("checkpoint_every", args.checkpoint_every),
                                    ("position_actions", args.position_actions),
                                    ("rotation_actions", args.rotation_actions),
-                                   ("tactile_swap", args.tactile_swap))
+                                   ("tactile_swap", args.tactile_swap),
+                                   ("down_dims",
+                                    tuple(args.down_dims) if args.down_dims else None))
                  if v is not None}
     if args.checkpoint_every is not None:
         overrides["val_every"] = args.checkpoint_every
@@ -718,6 +720,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tactile-swap", type=float, metavar="FRACTION",
                    help="give this fraction of every training batch another element's "
                         "tactile input, against leaning on touch (default 0)")
+    p.add_argument("--down-dims", type=int, nargs="+", metavar="WIDTH",
+                   help="widths of the temporal U-Net's levels (quick preset: 32 64 128; "
+                        "paper: 256 512 1024, as Diffusion Policy)")
     add_device_argument(p)
     p.set_defaults(func=cmd_train_policy)
 
