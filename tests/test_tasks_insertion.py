@@ -160,3 +160,50 @@ def test_body_contact_force(env):
     assert max(forces) > 0.5  # the expert touches the rim before it inserts
     with pytest.raises(ValueError):
         env.body_contact_force(part, "no_such_body")
+
+
+NO_MILESTONES = {"turned": False, "over_axis": False, "entered": False}
+
+
+def test_milestones_latch_in_order_on_an_expert_episode(env):
+    """``turned`` comes first, then ``over_axis``, then ``entered``, then success; they
+    stay set, and a reset clears them."""
+    obs, info = env.reset(seed=2)
+    assert env.task.milestones(env) == NO_MILESTONES
+    expert = env.task.expert(env, np.random.default_rng(2))
+    first = {}
+    for step in range(env.max_episode_steps):
+        obs, _, terminated, truncated, info = env.step(expert.act(obs))
+        for key in ("turned", "over_axis", "entered", "success"):
+            if info[key]:
+                first.setdefault(key, step)
+        if terminated or truncated:
+            break
+    assert info["success"] and all(info[k] for k in NO_MILESTONES)
+    assert first["turned"] < first["over_axis"] < first["entered"] <= first["success"]
+    env.reset(seed=2)
+    assert env.task.milestones(env) == NO_MILESTONES
+
+
+def test_milestones_of_an_insertion_that_misses_the_axis(env):
+    """An expert that aims 2 mm off the axis arrives turned, but is never over the
+    axis and never enters (the milestones read the true port)."""
+    task = env.task
+
+    class MisledTask:  # the task as the expert sees it: the port 2 mm off
+        def __getattr__(self, name):
+            return getattr(task, name)
+
+        def port_mouth(self, e):
+            mouth, yaw = task.port_mouth(e)
+            return mouth + np.array([0.002, 0.0, 0.0]), yaw
+
+    obs, info = env.reset(seed=0)
+    expert = task.expert(env, np.random.default_rng(0))
+    expert.task = MisledTask()
+    for _ in range(env.max_episode_steps):
+        obs, _, terminated, truncated, info = env.step(expert.act(obs))
+        if terminated or truncated:
+            break
+    assert not info["success"]
+    assert task.milestones(env) == {"turned": True, "over_axis": False, "entered": False}

@@ -322,6 +322,13 @@ class InsertionTask(Task):
     mean distance of ``part_keypoints`` (part frame) to ``seated_keypoints``
     (fixture frame) is below ``success_distance``; with ``half_turn_symmetric``
     the nearer of the two assignments counts (the part fits either way round).
+
+    Milestones, each latched at the first step it holds (where a failed episode
+    stopped): ``turned``, the tip within ``near_mouth`` of the mouth and its yaw
+    within ``fit_yaw`` of the fixture's; ``over_axis``, turned and within
+    ``fit_lateral`` of the axis, at most ``at_face`` above the face (on the rim
+    or in: ready to go in);
+    ``entered``, the tip ``entered_depth`` below the face inside the opening.
     """
 
     camera = "wrist"
@@ -342,6 +349,12 @@ class InsertionTask(Task):
     half_turn_symmetric = False
     success_distance = 0.0
     expert_type: type[InsertionExpert] = InsertionExpert
+    # past these the part does not go in (tests/test_tasks_insertion.py)
+    fit_lateral = 0.0008  # m off the axis
+    fit_yaw = float(np.deg2rad(3.4))  # rad off the fixture's yaw
+    near_mouth = 0.01  # m: how close the tip must be to count as at the mouth
+    at_face = 0.001  # m above the face: the tip on the rim, not passing over it
+    entered_depth = 0.002  # m below the face
 
     #: MJCF ``<material>`` assets of the part and the fixture
     materials = ""
@@ -383,6 +396,7 @@ class InsertionTask(Task):
         start_holding(env, tcp, self.grasp_opening, self.part, tcp)
         self._part_body = m.body(self.part).id
         self._fixture_body = m.body(self.fixture).id
+        self.turned = self.over_axis = self.entered = False
 
     def fixture_pose(self, env) -> tuple[np.ndarray, np.ndarray]:
         """The fixture's position and (3, 3) rotation matrix."""
@@ -408,7 +422,27 @@ class InsertionTask(Task):
         return float(min(np.linalg.norm(points - t, axis=1).mean() for t in orders))
 
     def success(self, env) -> bool:
+        self._update_milestones(env)  # the env calls success first each step
         return self.keypoint_distance(env) < self.success_distance
+
+    def _update_milestones(self, env) -> None:
+        tip, tip_yaw = self.plug_tip(env)
+        mouth, fixture_yaw = self.port_mouth(env)
+        period = np.pi if self.half_turn_symmetric else 2 * np.pi
+        lateral = float(np.linalg.norm(tip[:2] - mouth[:2]))
+        height = float(tip[2] - mouth[2])  # above the face: positive
+        turned = (abs(wrap_angle(fixture_yaw - tip_yaw, period)) < self.fit_yaw
+                  and float(np.linalg.norm(tip - mouth)) < self.near_mouth)
+        self.turned |= turned
+        self.over_axis |= turned and lateral < self.fit_lateral and height < self.at_face
+        # inside the opening: the clearance keeps an entered tip within a millimetre
+        self.entered |= height < -self.entered_depth and lateral < 2 * self.fit_lateral
+
+    def milestones(self, env) -> dict[str, bool]:
+        """``turned``, ``over_axis`` and ``entered`` (the class docstring): where
+        the episodes that did not succeed stopped."""
+        return {"turned": bool(self.turned), "over_axis": bool(self.over_axis),
+                "entered": bool(self.entered)}
 
     def plug_tip(self, env) -> tuple[np.ndarray, float]:
         """The part's tip on its axis (z = ``tip_z`` in the part frame) and its yaw."""
