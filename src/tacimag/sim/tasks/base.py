@@ -226,6 +226,39 @@ def hole_walls(half_x: float, half_y: float, wall: float, depth: float) -> list:
     ]
 
 
+def lead_in_walls(half_x: float, half_y: float, wall: float, depth: float,
+                  lead_in: float) -> list:
+    """``hole_walls`` with the opening's four top edges bevelled at 45 degrees,
+    ``lead_in`` (m) wide and deep: ``[(centre, half_sizes, quat_wxyz or None), ...]``.
+
+    In a section across an edge, the bevel is a box turned 45 degrees whose face
+    runs from ``lead_in`` below the face at the opening to ``lead_in`` out on the
+    face; it is centred ``lead_in`` out and down from the edge, so that all of it
+    lies inside the wall. Below the bevel the walls are ``hole_walls``' boxes cut
+    ``lead_in`` short; beside it, a strip of the face.
+    """
+    a, b, w, h, c = half_x, half_y, wall, depth, lead_in
+    low = h - c
+    boxes = [(pos, half, None) for pos, half in
+             ((p[:2] + (low / 2,), q[:2] + (low / 2,)) for p, q in hole_walls(a, b, w, h))]
+    boxes += [
+        ((a + c + (w - c) / 2, 0, h - c / 2), ((w - c) / 2, b + w, c / 2), None),
+        ((-a - c - (w - c) / 2, 0, h - c / 2), ((w - c) / 2, b + w, c / 2), None),
+        ((0, b + c + (w - c) / 2, h - c / 2), (a + c, (w - c) / 2, c / 2), None),
+        ((0, -b - c - (w - c) / 2, h - c / 2), (a + c, (w - c) / 2, c / 2), None),
+    ]
+    r = c / np.sqrt(2)  # the turned box's half side: its face spans the bevel
+    about_y = (np.cos(np.pi / 8), 0.0, np.sin(np.pi / 8), 0.0)
+    about_x = (np.cos(np.pi / 8), np.sin(np.pi / 8), 0.0, 0.0)
+    boxes += [
+        ((a + c, 0, h - c), (r, b + c, r), about_y),
+        ((-a - c, 0, h - c), (r, b + c, r), about_y),
+        ((0, b + c, h - c), (a + c, r, r), about_x),
+        ((0, -b - c, h - c), (a + c, r, r), about_x),
+    ]
+    return boxes
+
+
 # ---------------------------------------------------------------- held-part insertion
 class InsertionExpert(Expert):
     """Approach with a lateral error, touch, slide onto the axis on the rim, insert.
@@ -350,7 +383,7 @@ class InsertionTask(Task):
     success_distance = 0.0
     expert_type: type[InsertionExpert] = InsertionExpert
     # past these the part does not go in (tests/test_tasks_insertion.py)
-    fit_lateral = 0.0008  # m off the axis
+    fit_lateral = 0.0008  # m off the axis (a fixture with a lead-in catches more)
     fit_yaw = float(np.deg2rad(3.4))  # rad off the fixture's yaw
     near_mouth = 0.01  # m: how close the tip must be to count as at the mouth
     at_face = 0.001  # m above the face: the tip on the rim, not passing over it

@@ -20,8 +20,13 @@ i.e. the fingers' squeeze direction, z up, origin at the grasp centre = TCP):
 
 The port's contacts are stiff (solref 4 ms, with priority over the plug's), so
 that the solver's penetration (about 0.03 mm) stays far below the clearance:
-with the default soft contacts the box edges acted as 1.5 mm chamfers. 0.8 mm
-off the axis, or 3.4 degrees off in yaw, the shell does not go in.
+with the default soft contacts the box edges acted as 1.5 mm chamfers. The
+opening's top edges carry a 1 mm lead-in instead (45-degree bevels, collision
+geometry only), as the flared frame of a real receptacle: a shell up to about
+1.2 mm off the axis, pushed in, is guided into the opening; 1.6 mm off, or
+5.7 degrees off in yaw, it does not go in. (Until the twenty-second session the
+port had no lead-in and 0.8 mm off the axis stopped the shell: the policies came
+to about a millimetre of the axis and stayed on the rim, ``docs/results.md``.)
 
 Seated, the grip rests on the port's walls with the shell 12 mm deep (tip 1 mm
 above the port's floor) and the fingers 3 mm above the port.
@@ -53,6 +58,7 @@ from tacimag.sim.tasks.base import (
     InsertionTask,
     box_geom,
     hole_walls,
+    lead_in_walls,
 )
 
 # plug, metres (plug frame)
@@ -75,6 +81,7 @@ PORT_HALF_X = 0.00625
 PORT_HALF_Y = 0.0025
 PORT_DEPTH = 0.013
 PORT_WALL = 0.006
+PORT_LEAD_IN = 0.001  # the bevel on the opening's top edges
 TONGUE_HALF_X = 0.0052
 TONGUE_Y = (0.00035, 0.0015)  # the tongue's y extent, in the opening's +y half
 TONGUE_HEIGHT = 0.0115
@@ -108,6 +115,8 @@ class UsbInsertion(InsertionTask):
     seated_keypoints = KEYPOINT_TARGETS
     success_distance = SUCCESS_DISTANCE
     expert_type = UsbInsertionExpert
+    # the lead-in catches the shell this far off the axis (the clearance and the bevel)
+    fit_lateral = PORT_HALF_Y - SHELL_HALF_Y + PORT_LEAD_IN
     materials = """
     <material name="usb_grip" rgba="0.12 0.12 0.13 1"/>
     <material name="usb_metal" rgba="0.78 0.78 0.8 1" specular="0.8" shininess="0.6"/>
@@ -150,8 +159,11 @@ class UsbInsertion(InsertionTask):
         walls = hole_walls(a, b, PORT_WALL, h)
         ty0, ty1 = TONGUE_Y
         geoms = [
-            *(box_geom(f"port_wall{i}", "collision", pos, half, STIFF_CONTACT)
-              for i, (pos, half) in enumerate(walls)),
+            *(box_geom(f"port_wall{i}", "collision", pos, half,
+                       (f'quat="{" ".join(f"{v:.6f}" for v in quat)}" ' if quat else "")
+                       + STIFF_CONTACT)
+              for i, (pos, half, quat) in enumerate(
+                  lead_in_walls(a, b, PORT_WALL, h, PORT_LEAD_IN))),
             box_geom("port_tongue", "solid", (0, (ty0 + ty1) / 2, TONGUE_HEIGHT / 2),
                      (TONGUE_HALF_X, (ty1 - ty0) / 2, TONGUE_HEIGHT / 2),
                      f'material="usb_tongue" {STIFF_CONTACT}'),
