@@ -238,9 +238,9 @@ def lead_in_walls(half_x: float, half_y: float, wall: float, depth: float,
     ``lead_in`` short; beside it, a strip of the face.
     """
     a, b, w, h, c = half_x, half_y, wall, depth, lead_in
-    low = h - c
-    boxes = [(pos, half, None) for pos, half in
-             ((p[:2] + (low / 2,), q[:2] + (low / 2,)) for p, q in hole_walls(a, b, w, h))]
+    # the walls up to the bevels' foot, lead_in below the face
+    boxes = [((x, y, (h - c) / 2), (hx, hy, (h - c) / 2), None)
+             for (x, y, _), (hx, hy, _) in hole_walls(a, b, w, h)]
     boxes += [
         ((a + c + (w - c) / 2, 0, h - c / 2), ((w - c) / 2, b + w, c / 2), None),
         ((-a - c - (w - c) / 2, 0, h - c / 2), ((w - c) / 2, b + w, c / 2), None),
