@@ -51,8 +51,10 @@ def main() -> None:
                 break
         print(f"init {seed}: success {info['success']}")
         first = next((i for i, r in enumerate(rows) if r[4]), None)
-        for r in rows[max(0, (first or 0) - 2):(first or 0) + 25]:
-            print("  step %d  lateral %.2f mm  height %.2f mm  action z %.3f  touch %d" % r)
+        for step, lateral, height, action_z, touch in rows[max(0, (first or 0) - 2):
+                                                           (first or 0) + 25]:
+            print(f"  step {step}  lateral {lateral:.2f} mm  height {height:.2f} mm  "
+                  f"action z {action_z:.3f}  touch {touch}")
 
 
 if __name__ == "__main__":
