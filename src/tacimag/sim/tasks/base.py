@@ -198,8 +198,10 @@ def rotation_towards(current_quat, target_quat, gain: float = 0.5) -> np.ndarray
 STIFF_CONTACT = 'priority="2" solref="0.004 1" solimp="0.95 0.99 0.0002"'
 
 
-def box_geom(name: str, cls: str, pos, half, extra: str = "", digits: int | None = 6) -> str:
-    """An MJCF box geom (``name`` may be empty); ``half`` are its half-sizes.
+def box_geom(name: str, cls: str, pos, half, extra: str = "", digits: int | None = 6,
+             quat=None) -> str:
+    """An MJCF box geom (``name`` may be empty); ``half`` are its half-sizes and
+    ``quat`` (w, x, y, z) its orientation, if it is turned.
 
     Numbers are written with ``digits`` decimals, or exactly (shortest
     round-trip form) with ``digits=None``.
@@ -210,7 +212,8 @@ def box_geom(name: str, cls: str, pos, half, extra: str = "", digits: int | None
     p = " ".join(number(v) for v in pos)
     s = " ".join(number(v) for v in half)
     label = f'name="{name}" ' if name else ""
-    return f'<geom {label}class="{cls}" type="box" pos="{p}" size="{s}" {extra}/>'
+    turned = f'quat="{" ".join(number(v) for v in quat)}" ' if quat is not None else ""
+    return f'<geom {label}class="{cls}" type="box" pos="{p}" size="{s}" {turned}{extra}/>'
 
 
 def hole_walls(half_x: float, half_y: float, wall: float, depth: float) -> list:
@@ -360,8 +363,8 @@ class InsertionTask(Task):
     stopped): ``turned``, the tip within ``near_mouth`` of the mouth and its yaw
     within ``fit_yaw`` of the fixture's; ``over_axis``, turned and within
     ``fit_lateral`` of the axis, at most ``at_face`` above the face (on the rim
-    or in: ready to go in);
-    ``entered``, the tip ``entered_depth`` below the face inside the opening.
+    or in: ready to go in); ``entered``, the tip ``entered_depth`` below the face
+    inside the opening.
     """
 
     camera = "wrist"
@@ -468,7 +471,7 @@ class InsertionTask(Task):
                   and float(np.linalg.norm(tip - mouth)) < self.near_mouth)
         self.turned |= turned
         self.over_axis |= turned and lateral < self.fit_lateral and height < self.at_face
-        # inside the opening: the clearance keeps an entered tip within a millimetre
+        # inside the opening, not beside the fixture: an entered tip stays within the catch
         self.entered |= height < -self.entered_depth and lateral < 2 * self.fit_lateral
 
     def milestones(self, env) -> dict[str, bool]:

@@ -159,9 +159,7 @@ class UsbInsertion(InsertionTask):
         walls = hole_walls(a, b, PORT_WALL, h)
         ty0, ty1 = TONGUE_Y
         geoms = [
-            *(box_geom(f"port_wall{i}", "collision", pos, half,
-                       (f'quat="{" ".join(f"{v:.6f}" for v in quat)}" ' if quat else "")
-                       + STIFF_CONTACT)
+            *(box_geom(f"port_wall{i}", "collision", pos, half, STIFF_CONTACT, quat=quat)
               for i, (pos, half, quat) in enumerate(
                   lead_in_walls(a, b, PORT_WALL, h, PORT_LEAD_IN))),
             box_geom("port_tongue", "solid", (0, (ty0 + ty1) / 2, TONGUE_HEIGHT / 2),
