@@ -2,7 +2,10 @@
 
 ``python slide_direction.py RUN OUT.json [CHECKPOINTS...]``: the rollouts of RUN's
 eval.json (its checkpoints and initial states, or only the CHECKPOINTS named), run
-again step by step; ``python slide_direction.py --expert N OUT.json``: N expert
+again step by step; with ``--frozen-touch`` first, the policy is shown the episode's
+first TacFF frame (the grasp, before any contact) at every step instead of the
+measured one, and the success may differ from eval.json's (a question, not a rerun);
+``python slide_direction.py --expert N OUT.json``: N expert
 episodes (initial states 0..N-1). Per episode, per step from the first plug-port
 contact: the tip's offset from the port's axis (x, y, mm, world frame), its height
 above the face (mm), the mean shear over the pad (N, sensor frame) and whether the
@@ -44,7 +47,17 @@ def trace(env, make_act, seed: int) -> dict:
         if terminated or truncated:
             break
     return {"init_seed": seed, "success": bool(info["success"]), "touched_at": touched,
-            "rows": rows}
+            "milestones": task.milestones(env), "rows": rows}
+
+
+def frozen_touch(act):
+    """``act`` shown the first TacFF frame it is given at every later step."""
+    first = {}
+
+    def act_frozen(obs):
+        first.setdefault("tactile_ff", obs["tactile_ff"].copy())
+        return act({**obs, "tactile_ff": first["tactile_ff"]})
+    return act_frozen
 
 
 def main() -> None:
@@ -59,7 +72,9 @@ def main() -> None:
             episode = trace(env, make_expert, seed)
             out.append({"checkpoint": "expert", **episode})
     else:
-        run, path, only = sys.argv[1], sys.argv[2], set(sys.argv[3:])
+        frozen = sys.argv[1] == "--frozen-touch"
+        args = sys.argv[2:] if frozen else sys.argv[1:]
+        run, path, only = args[0], args[1], set(args[2:])
         with open(f"{run}/eval.json") as f:
             ev = json.load(f)
         runners = {}
@@ -71,10 +86,13 @@ def main() -> None:
                 runners[c] = PolicyRunner.load(run, f"{run}/checkpoints/{c}/policy.safetensors")
             runner = runners[c]
             runner.reset(seed=r["init_seed"])
-            episode = trace(env, lambda runner=runner: runner.act, r["init_seed"])
-            if episode["success"] != r["success"]:
+            act = frozen_touch(runner.act) if frozen else runner.act
+            episode = trace(env, lambda act=act: act, r["init_seed"])
+            if not frozen and episode["success"] != r["success"]:
                 raise SystemExit(f"{c} init {r['init_seed']}: the rerun's success differs")
-            out.append({"checkpoint": c, "milestones": r["milestones"], **episode})
+            if not frozen and episode["milestones"] != r["milestones"]:
+                raise SystemExit(f"{c} init {r['init_seed']}: the rerun's milestones differ")
+            out.append({"checkpoint": c, "frozen_touch": frozen, **episode})
             print(c, r["init_seed"], episode["success"], flush=True)
     with open(path, "w") as f:
         json.dump(out, f)
