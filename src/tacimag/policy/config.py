@@ -108,10 +108,10 @@ class PolicyConfig:
             and fell 13 points below vision over six seeds; with 0.5 they came
             back to vision's level (74% against 75% on two seeds) without going
             above it. On ``usb`` (section 32), where the ff_real policies fell 20
-            points below vision, 0.5 took them from 13.0% to 43.3% over two seeds,
-            +10.0 [+2.2, +17.6] over vision. On ``sorting``, where imagined touch
-            helps, 0.5 cost part of the gain (47/60 -> 39/60, one seed), so it is
-            off by default.
+            points below vision, 0.5 took them from 13.0% (two seeds) to 43.3%
+            (three seeds), +8.0 [+1.6, +14.3] over vision. On ``sorting``,
+            where imagined touch helps, 0.5 cost part of the gain (47/60 ->
+            39/60, one seed), so it is off by default.
     Training:
         steps, batch_size, lr, weight_decay, warmup_steps, ema_power,
         mixed_precision, val_every, checkpoint_every, keep_checkpoints (the
