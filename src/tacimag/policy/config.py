@@ -109,7 +109,9 @@ class PolicyConfig:
             back to vision's level (74% against 75% on two seeds) without going
             above it. On ``usb`` (section 32), where the ff_real policies fell 20
             points below vision, 0.5 took them from 13.0% (two seeds) to 43.3%
-            (three seeds), +8.0 [+1.6, +14.3] over vision. On ``sorting``,
+            (three seeds), +8.0 [+1.6, +14.3] over vision. On ``bulb`` (section
+            33), where touch alone tells home, it kept most of real touch's gain
+            (+13.1 against +16.0 over vision, three seeds). On ``sorting``,
             where imagined touch helps, 0.5 cost part of the gain (47/60 ->
             39/60, one seed), so it is off by default.
     Training:
