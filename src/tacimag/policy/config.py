@@ -112,8 +112,9 @@ class PolicyConfig:
             (three seeds), +8.0 [+1.6, +14.3] over vision. On ``bulb`` (section
             33), where touch alone tells home, it kept most of real touch's gain
             (+13.1 against +16.0 over vision, three seeds). On ``sorting``,
-            where imagined touch helps, 0.5 cost part of the gain (47/60 ->
-            39/60, one seed), so it is off by default.
+            where touch tells the ball, 0.5 cost part of the gain (real touch
+            53/60 -> 42/60, imagined 47/60 -> 39/60, one seed each), so it is
+            off by default.
     Training:
         steps, batch_size, lr, weight_decay, warmup_steps, ema_power,
         mixed_precision, val_every, checkpoint_every, keep_checkpoints (the
