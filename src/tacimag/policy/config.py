@@ -107,9 +107,9 @@ class PolicyConfig:
             lean on an imagined field that carries nothing the camera does not
             and fell 13 points below vision over six seeds; with 0.5 they came
             back to vision's level (74% against 75% on two seeds) without going
-            above it. On ``usb`` (section 32), where the ff_real policies fell 20
-            points below vision, 0.5 took them from 13.0% (two seeds) to 43.3%
-            (three seeds), +8.0 [+1.6, +14.3] over vision. On ``bulb`` (section
+            above it. On ``usb`` (section 32), where the ff_real policies fell 24
+            points below vision, 0.5 took them from 11.6% to 43.3% over three
+            seeds, +8.0 [+1.6, +14.3] over vision. On ``bulb`` (section
             33), where touch alone tells home, it kept most of real touch's gain
             (+13.1 against +16.0 over vision, three seeds). On ``sorting``,
             where touch tells the ball, 0.5 cost part of the gain (real touch
