@@ -105,24 +105,21 @@ def test_the_fit_is_tight(env):
 
 @pytest.mark.parametrize("axis", [0, 1])
 def test_the_fit_is_tight_off_axis(env, monkeypatch, axis):
-    # ...but the clearance is 0.25-0.3 mm per side: plug's pins 0.8 mm off the axis do
-    # not go in, nor does usb's shell 1.6 mm off (its port's 1 mm lead-in catches more)
+    # ...but the clearance is 0.25-0.3 mm per side and the 1 mm lead-in catches no
+    # more than about 1.2 mm: 1.6 mm off the axis, the shell (pins) do not go in
     offset = np.zeros(3)
-    offset[axis] = 0.0016 if env.task.name == "usb" else 0.0008
+    offset[axis] = 0.0016
     assert _depth_reached(env, monkeypatch, offset_port=offset) < 0.001
 
 
 @pytest.mark.parametrize("axis", [0, 1])
-def test_the_usb_lead_in_guides_the_shell_in(monkeypatch, axis):
-    # 0.8 mm off the axis, three times the clearance, the bevel guides usb's shell in
-    # (plug's socket has no lead-in: there 0.8 mm stops the pins, above)
-    usb_env = TacimagEnv(UsbInsertion(), SimConfig(render_cameras=False))
+def test_the_lead_in_guides_the_part_in(env, monkeypatch, axis):
+    # 0.8 mm off the axis, about three times the clearance, the bevels guide the
+    # shell (pins) in; without them 0.8 mm stopped it (until the twenty-fifth
+    # session plug's socket had none)
     offset = np.zeros(3)
     offset[axis] = 0.0008
-    try:
-        assert _depth_reached(usb_env, monkeypatch, offset_port=offset) > 0.008
-    finally:
-        usb_env.close()
+    assert _depth_reached(env, monkeypatch, offset_port=offset) > 0.008
 
 
 def test_orientation_matters(env, monkeypatch):

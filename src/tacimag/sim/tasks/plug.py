@@ -11,9 +11,11 @@ centre = TCP):
   19 mm long (tips at z = -38). The pins lie outside the pads' 14.2 mm field of
   view: the sensor sees the body it holds, and a pin touching the socket shows
   as a change of the force and shear on the pad.
-* Socket (a mocap body on the table): a block 39.6 x 20.6 x 20 mm built of five
-  boxes that leave two square holes, 4.6 x 4.6 mm and 20 mm deep, 19 mm apart:
-  0.3 mm clearance per side around each pin. The socket's position is
+* Socket (a mocap body on the table): a block 39.6 x 20.6 x 20 mm that leaves
+  two square holes, 4.6 x 4.6 mm and 20 mm deep, 19 mm apart: 0.3 mm clearance
+  per side around each pin. Each hole's top edges carry a 1 mm lead-in
+  (45-degree bevels, collision geometry only), as the chamfered entries of a
+  real socket. The socket's position is
   randomised within +-40 mm and its yaw within +-60 degrees (the plug is
   symmetric under a half turn, so either way round fits); the gripper starts
   40-70 mm above it, up to 30 mm off laterally, upright with yaw 0, holding the
@@ -21,8 +23,12 @@ centre = TCP):
 
 As in ``usb``, the socket's contacts are stiff (solref 4 ms, with priority),
 so that the solver's penetration stays far below the clearance; the pins are
-flat-ended because rounded (capsule) tips let a 1 mm misalignment slide in.
-0.8 mm off the axis, or 3.4 degrees off in yaw, the pins do not go in.
+flat-ended because rounded (capsule) tips let any misalignment the lead-in
+does not catch slide in. Pins up to about 1 mm off the axis (1.3 mm on some
+approaches), pushed, are guided in by the bevels; 1.4 mm off, or 3.4 degrees
+off in yaw, they do not go in. (Until the twenty-fifth session the holes had
+no lead-in and 0.8 mm off the axis stopped the pins, ``docs/results.md``
+section 34.)
 
 Seated, the body rests on the socket with the pins 19 mm deep (tips 1 mm above
 the holes' floor) and the fingers 4 mm above the socket.
@@ -53,7 +59,13 @@ from tacimag.sim.meshes import (
     spherical_cap,
     to_binary_stl,
 )
-from tacimag.sim.tasks.base import STIFF_CONTACT, InsertionExpert, InsertionTask, box_geom
+from tacimag.sim.tasks.base import (
+    STIFF_CONTACT,
+    InsertionExpert,
+    InsertionTask,
+    box_geom,
+    lead_in_walls,
+)
 
 # plug, metres (plug frame)
 BODY_HALF_X = 0.017
@@ -74,6 +86,7 @@ PIN_MASS = 0.003
 HOLE_HALF = 0.0023
 SOCKET_HEIGHT = 0.020
 SOCKET_WALL = 0.008
+SOCKET_LEAD_IN = 0.001  # the bevel on each hole's top edges
 SOCKET_XY_RANGE = 0.04
 SOCKET_YAW_RANGE = np.pi / 3
 # success
@@ -105,6 +118,8 @@ class PlugInsertion(InsertionTask):
     half_turn_symmetric = True
     success_distance = SUCCESS_DISTANCE
     expert_type = PlugInsertionExpert
+    # the lead-in catches the pins this far off the axis (the clearance and the bevel)
+    fit_lateral = HOLE_HALF - PIN_RADIUS + SOCKET_LEAD_IN
     materials = """
     <material name="plug_body" rgba="0.15 0.15 0.16 1"/>
     <material name="plug_pin" rgba="0.8 0.72 0.45 1" specular="0.8" shininess="0.6"/>
@@ -137,6 +152,18 @@ class PlugInsertion(InsertionTask):
 
     def fixture_geoms(self) -> tuple[list[str], dict[str, bytes]]:
         h, w, x, z = HOLE_HALF, SOCKET_WALL, X_PIN, SOCKET_HEIGHT / 2
+        # collision: each hole in its own bevelled block, the blocks overlapping
+        # between the holes (one body: they never collide with each other)
+        walls = [((cx + dx, cy, cz), half, quat)
+                 for dx in (x, -x)
+                 for (cx, cy, cz), half, quat in lead_in_walls(h, h, w, SOCKET_HEIGHT,
+                                                               SOCKET_LEAD_IN)]
+        geoms = [
+            *(box_geom(f"socket_wall{i}", "collision", pos, half, STIFF_CONTACT, quat=quat)
+              for i, (pos, half, quat) in enumerate(walls)),
+            '<geom class="visual" type="mesh" mesh="socket" material="socket"/>',
+        ]
+        # seen: the block with its two square holes (the bevels are not drawn)
         out_x = x + h + w
         blocks = [
             ((0, h + w / 2, z), (out_x, w / 2, z)),  # +y wall
@@ -144,10 +171,5 @@ class PlugInsertion(InsertionTask):
             ((0, 0, z), (x - h, h, z)),  # between the holes
             ((x + h + w / 2, 0, z), (w / 2, h, z)),  # outer ends
             ((-x - h - w / 2, 0, z), (w / 2, h, z)),
-        ]
-        geoms = [
-            *(box_geom(f"socket_wall{i}", "collision", pos, half, STIFF_CONTACT)
-              for i, (pos, half) in enumerate(blocks)),
-            '<geom class="visual" type="mesh" mesh="socket" material="socket"/>',
         ]
         return geoms, {"socket.stl": to_binary_stl(*box_mesh(blocks))}
