@@ -106,7 +106,7 @@ def test_the_fit_is_tight(env):
 @pytest.mark.parametrize("axis", [0, 1])
 def test_the_fit_is_tight_off_axis(env, monkeypatch, axis):
     # ...but the clearance is 0.25-0.3 mm per side and the 1 mm lead-in catches no
-    # more than about 1.2 mm: 1.6 mm off the axis, the shell (pins) do not go in
+    # more than about 1.2-1.3 mm: 1.6 mm off the axis, the shell (pins) do not go in
     offset = np.zeros(3)
     offset[axis] = 0.0016
     assert _depth_reached(env, monkeypatch, offset_port=offset) < 0.001
