@@ -109,9 +109,10 @@ class PolicyConfig:
             back to vision's level (74% against 75% on two seeds) without going
             above it. On ``usb`` (section 32), where the ff_real policies fell 24
             points below vision, 0.5 took them from 11.6% to 43.3% over three
-            seeds, +8.0 [+1.6, +14.3] over vision. On ``bulb`` (section
-            33), where touch alone tells home, it kept most of real touch's gain
-            (+13.1 against +16.0 over vision, three seeds). On ``sorting``,
+            seeds, +8.0 [+1.6, +14.3] over vision; on ``plug`` with its lead-in
+            (section 34) from 45.3% to 82.0%, −3.6 against vision. On ``bulb``
+            (section 33), where touch alone tells home, it kept most of real
+            touch's gain (+13.1 against +16.0 over vision, three seeds). On ``sorting``,
             where touch tells the ball, 0.5 cost part of the gain (real touch
             53/60 -> 42/60, imagined 47/60 -> 39/60, one seed each), so it is
             off by default.
